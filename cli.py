@@ -1,0 +1,363 @@
+"""``man``: train and evaluate MAN, DQN and Double DQN from the command line.
+
+    man train maze --dims 6                 # MAN on the 6-D maze, live progress, summary table
+    man train maze --dims 6 --agent dqn     # the DQN baseline on the same maze
+    man eval runs/<run>                     # greedy episodes of a saved run
+
+This file owns everything a person sees: options, progress, tables, run folders and plots.
+The algorithm is in ``man.py``, the environments in ``envs.py``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import dataclasses
+import enum
+import json
+import math
+import platform
+import sys
+import time
+from collections import deque
+from pathlib import Path
+
+import gymnasium as gym
+import torch
+import typer
+from rich.console import Console, Group
+from rich.live import Live
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn, TimeRemainingColumn
+from rich.table import Table
+from rich.text import Text
+from typer._click.exceptions import ClickException, NoArgsIsHelpError, UsageError
+from typer.core import TyperGroup
+
+import envs
+import man
+
+MAZE, ALGORITHM, RUN = "Maze (--dims, --size, --max-steps)", "Algorithm", "Run"
+RUN_FILES = ("config.json", "metrics.csv", "eval.csv", "summary.json", "model.pt", "curve.png")
+
+
+class OneLineErrors(TyperGroup):
+    """Every usage error, ours or Typer's, as one line on stderr with exit code 2."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        try:
+            code = super().main(args=args, prog_name=prog_name, complete_var=complete_var,
+                                standalone_mode=False, **extra)
+        except NoArgsIsHelpError as error:
+            typer.echo(error.ctx.get_help())
+            sys.exit(0)
+        except ClickException as error:
+            where = error.ctx.command_path if isinstance(error, UsageError) and error.ctx else "man"
+            hint = f" (see '{where} --help')" if isinstance(error, UsageError) else ""
+            typer.echo(f"{where}: error: {error.format_message()}{hint}", err=True)
+            sys.exit(2)
+        sys.exit(code if isinstance(code, int) else 0)
+
+
+app = typer.Typer(cls=OneLineErrors, no_args_is_help=True, add_completion=False,
+                  help="Multi-Action Networks (MAN) learning: train and evaluate agents.")
+console = Console()
+
+
+def fail(message: str):
+    """Stop with a usage error: one line on stderr, exit code 2."""
+    raise UsageError(message)
+
+
+Agents = enum.Enum("Agents", {name: name for name in man.AGENTS}, type=str)
+Targets = enum.Enum("Targets", {name: name for name in man.TARGETS}, type=str)
+Losses = enum.Enum("Losses", {name: name for name in man.LOSSES}, type=str)
+Presets = enum.Enum("Presets", {"default": "default", "paper": "paper"}, type=str)
+
+
+def parse_hidden(text: str) -> tuple[int, ...]:
+    try:
+        widths = tuple(int(w) for w in text.split(","))
+    except ValueError:
+        raise typer.BadParameter(f"{text!r} is not a comma-separated list of widths, e.g. 256,512,256")
+    if min(widths) < 1:
+        raise typer.BadParameter(f"{text!r}: every width must be at least 1")
+    return widths
+
+
+# ---------------------------------------------------------------------------------------------
+# Environments
+# ---------------------------------------------------------------------------------------------
+
+
+def make_env(env_id: str, env_kwargs: dict):
+    """``gymnasium.make`` with the errors a person can fix turned into usage errors."""
+    try:
+        return gym.make(env_id, **env_kwargs)
+    except (gym.error.Error, ModuleNotFoundError, ImportError, ValueError, TypeError) as error:
+        fail(f"cannot make env {env_id!r}: {error}")
+
+
+def env_spec(name: str, maze: dict, given: set[str]) -> tuple[str, dict]:
+    """The gymnasium id and kwargs of ``man train ENV``: a short name (``maze``) or any id."""
+    if name in envs.ENVS:
+        return envs.ENVS[name], maze
+    if given:
+        fail(f"--{sorted(given)[0].replace('_', '-')} only applies to the maze, not to {name!r}")
+    return name, {}
+
+
+# ---------------------------------------------------------------------------------------------
+# man train
+# ---------------------------------------------------------------------------------------------
+
+
+class SpeedColumn(ProgressColumn):
+    def render(self, task):
+        return Text(f"{task.speed:,.0f} steps/s" if task.speed else "… steps/s", style="cyan")
+
+
+class Monitor:
+    """Receives the training loop's events: writes metrics.csv and eval.csv row by row and
+    keeps the live display up to date."""
+
+    def __init__(self, run_dir: Path, trainer: man.Trainer, progress: Progress | None, task):
+        self.trainer, self.progress, self.task = trainer, progress, task
+        self.metrics_file = open(run_dir / "metrics.csv", "w", newline="")
+        self.eval_file = open(run_dir / "eval.csv", "w", newline="")
+        self.metrics, self.evals = csv.writer(self.metrics_file), csv.writer(self.eval_file)
+        self.metrics.writerow(["step", "episode", "return", "length", "success"])
+        self.evals.writerow(["step", "mean_return", "success_rate", "episodes"])
+        self.recent = deque(maxlen=100)  # (return, success) of the last training episodes
+        self.episodes, self.evaluations = [], []
+
+    def __call__(self, event):
+        if isinstance(event, man.Episode):
+            self.metrics.writerow([event.step, event.episode, event.return_, event.length, int(event.success)])
+            self.episodes.append(event)
+            self.recent.append((event.return_, event.success))
+        else:
+            self.evals.writerow(list(event))
+            self.eval_file.flush()
+            self.evaluations.append(event)
+        if self.progress is not None:
+            self.progress.update(self.task, completed=self.trainer.step)
+
+    def __rich__(self):  # the line under the progress bar in the live display
+        return Text(self.stats(), style="dim")
+
+    def stats(self) -> str:
+        n = len(self.recent)
+        line = f"ε {self.trainer.agent.epsilon:.2f}"
+        if n:
+            line += (f" · return {sum(r for r, _ in self.recent) / n:.1f}"
+                     f" · success {sum(s for _, s in self.recent) / n:.0%}")
+        if self.evaluations:
+            last = self.evaluations[-1]
+            line += f" · greedy {last.success_rate:.0%} / {last.mean_return:.1f}"
+        return line
+
+    def close(self):
+        self.metrics_file.close()
+        self.eval_file.close()
+
+
+def run_folder(out: Path | None, env_name: str, agent: str, force: bool) -> Path:
+    if out is None:
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        label = env_name.replace("/", "_").replace(":", "_")
+        out = Path("runs") / f"{label}-{agent}-{stamp}"
+        suffix = 1
+        while out.exists():
+            suffix += 1
+            out = Path("runs") / f"{label}-{agent}-{stamp}-{suffix}"
+    elif out.exists() and not out.is_dir():
+        fail(f"--out {out} is a file, not a folder")
+    elif out.exists() and any(out.iterdir()) and not force:
+        fail(f"--out {out} already holds a run; choose another folder or add --force to overwrite it")
+    return out
+
+
+def versions() -> dict:
+    return {"python": platform.python_version(), "torch": torch.__version__,
+            "gymnasium": gym.__version__, "man": man.__version__}
+
+
+def plot(run_dir: Path, episodes: list[man.Episode], evaluations: list[man.Evaluation], title: str):
+    """curve.png: training return (mean of 100 episodes) and greedy evaluations against steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
+    if episodes:
+        returns = [e.return_ for e in episodes]
+        window = [sum(returns[max(0, i - 99): i + 1]) / len(returns[max(0, i - 99): i + 1]) for i in range(len(returns))]
+        left.plot([e.step for e in episodes], window, label="training (ε-greedy), mean of 100 episodes")
+    left.plot([e.step for e in evaluations], [e.mean_return for e in evaluations], "o-", label="greedy evaluation")
+    left.set(xlabel="environment steps", ylabel="episode return", title="Return")
+    left.legend()
+    right.plot([e.step for e in evaluations], [e.success_rate for e in evaluations], "o-", color="tab:green")
+    right.set(xlabel="environment steps", ylabel="success rate", title="Greedy success", ylim=(-0.02, 1.02))
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(run_dir / "curve.png", dpi=110)
+    plt.close(fig)
+
+
+def summary_table(title: str, rows: dict) -> Table:
+    table = Table(title=title, show_header=False, title_justify="left")
+    table.add_column(style="bold")
+    table.add_column()
+    for key, value in rows.items():
+        table.add_row(key, value)
+    return table
+
+
+@app.command()
+def train(
+    ctx: typer.Context,
+    env: str = typer.Argument(..., help="maze, or any gymnasium id; 'module:Env-v0' imports module first."),
+    dims: int = typer.Option(2, min=1, help="Maze dimensions N (3^N joint actions).", rich_help_panel=MAZE),
+    size: int = typer.Option(20, min=2, help="Cells per maze axis.", rich_help_panel=MAZE),
+    max_steps: int = typer.Option(40, min=1, help="Maze episode length (truncation).", rich_help_panel=MAZE),
+    agent: Agents = typer.Option(man.Config.agent, help="Agent: MAN, or the flat DQN / Double DQN baselines.", rich_help_panel=ALGORITHM),
+    target: Targets = typer.Option(man.Config.target, help="Reading of the MAN target (README: 'The target').", rich_help_panel=ALGORITHM),
+    preset: Presets = typer.Option("default", help="'paper': the paper's 256-512-256 nets, MSE and 10k burn-in; options given beside it win.", rich_help_panel=ALGORITHM),
+    hidden: str = typer.Option(",".join(map(str, man.Config.hidden)), help="Hidden widths of each Q-network, comma-separated.", rich_help_panel=ALGORITHM),
+    lr: float = typer.Option(man.Config.lr, help="Adam learning rate.", rich_help_panel=ALGORITHM),
+    gamma: float = typer.Option(man.Config.gamma, help="Discount γ.", rich_help_panel=ALGORITHM),
+    tau: float = typer.Option(man.Config.tau, help="Soft target update τ.", rich_help_panel=ALGORITHM),
+    target_update_every: int = typer.Option(man.Config.target_update_every, min=0, help="If > 0, hard target copy every that many updates instead of τ.", rich_help_panel=ALGORITHM),
+    batch_size: int = typer.Option(man.Config.batch_size, min=1, help="Minibatch size.", rich_help_panel=ALGORITHM),
+    buffer_size: int = typer.Option(man.Config.buffer_size, min=1, help="Replay capacity.", rich_help_panel=ALGORITHM),
+    learning_starts: int = typer.Option(man.Config.learning_starts, min=0, help="Steps before the first update.", rich_help_panel=ALGORITHM),
+    eps_decay_steps: int = typer.Option(man.Config.eps_decay_steps, min=0, help="Steps of the linear ε decay 1 → 0.1.", rich_help_panel=ALGORITHM),
+    loss: Losses = typer.Option(man.Config.loss, help="TD loss (the paper: mse).", rich_help_panel=ALGORITHM),
+    steps: int = typer.Option(man.Config.steps, min=1, help="Environment steps.", rich_help_panel=RUN),
+    seed: int = typer.Option(man.Config.seed, help="Seed of weights, exploration, replay and env.", rich_help_panel=RUN),
+    eval_every: int = typer.Option(man.Config.eval_every, min=0, help="Greedy evaluation every that many steps (0: at the end only).", rich_help_panel=RUN),
+    eval_episodes: int = typer.Option(man.Config.eval_episodes, min=1, help="Episodes per greedy evaluation.", rich_help_panel=RUN),
+    device: str = typer.Option(man.Config.device, help="auto, cpu or cuda.", rich_help_panel=RUN),
+    threads: int = typer.Option(1, min=1, help="torch CPU threads (1 is fastest for these small nets).", rich_help_panel=RUN),
+    out: Path = typer.Option(None, help="Run folder [default: runs/<env>-<agent>-<time>].", rich_help_panel=RUN),
+    force: bool = typer.Option(False, "--force", help="Overwrite the run in --out.", rich_help_panel=RUN),
+    quiet: bool = typer.Option(False, "--quiet", help="Print only the summary.", rich_help_panel=RUN),
+):
+    """Train an agent on an env; writes a run folder (README: 'The run folder')."""
+    given = {name for name in ctx.params if ctx.get_parameter_source(name).name != "DEFAULT"}
+    env_id, env_kwargs = env_spec(env, {"dims": dims, "size": size, "max_steps": max_steps},
+                                  given & {"dims", "size", "max_steps"})
+    settings = dict(agent=agent.value, target=target.value, hidden=parse_hidden(hidden), lr=lr,
+                    gamma=gamma, tau=tau, target_update_every=target_update_every,
+                    batch_size=batch_size, buffer_size=buffer_size, learning_starts=learning_starts,
+                    eps_decay_steps=eps_decay_steps, loss=loss.value, steps=steps, seed=seed,
+                    eval_every=eval_every, eval_episodes=eval_episodes, device=device)
+    if preset.value == "paper":
+        paper = dataclasses.asdict(man.Config.paper())
+        settings.update({name: paper[name] for name in settings if name not in given and paper[name] != getattr(man.Config, name)})
+    torch.set_num_threads(threads)
+    train_env, eval_env = make_env(env_id, env_kwargs), make_env(env_id, env_kwargs)
+    try:
+        config = man.Config(**settings)
+        trainer = man.Trainer(train_env, config, eval_env)
+    except ValueError as error:
+        fail(str(error))
+
+    run_dir = run_folder(out, env, config.agent, force)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    for name in RUN_FILES:  # --force: nothing of the old run may survive beside the new one
+        (run_dir / name).unlink(missing_ok=True)
+    record = {"env": env, "env_id": env_id, "env_kwargs": env_kwargs, "preset": preset.value,
+              "threads": threads, **dataclasses.asdict(config), "versions": versions()}
+    (run_dir / "config.json").write_text(json.dumps(record, indent=2) + "\n")
+
+    title = f"{config.agent.upper()} on {env}" + (f" {dims}-D" if env in envs.ENVS else "")
+    progress = None if quiet else Progress(
+        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), SpeedColumn(),
+        TimeRemainingColumn(), console=console)
+    task = progress.add_task(title, total=config.steps) if progress else None
+    monitor = Monitor(run_dir, trainer, progress, task)
+    live = Live(Group(progress, monitor), console=console) if progress else contextlib.nullcontext()
+    start = time.perf_counter()
+    try:
+        with live:
+            final = trainer.run(monitor)
+        if progress and not console.is_terminal:
+            console.print()  # a live display that is not a terminal ends without a newline
+    finally:
+        monitor.close()
+    wall_s = time.perf_counter() - start
+
+    torch.save(trainer.agent.state_dict(), run_dir / "model.pt")
+    summary = {"success_rate": final.success_rate, "mean_return": final.mean_return,
+               "eval_episodes": final.episodes, "steps": trainer.step, "episodes": trainer.episode,
+               "wall_s": round(wall_s, 2), "steps_per_s": round(trainer.step / wall_s, 1),
+               "device": str(trainer.agent.device)}
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    plot(run_dir, monitor.episodes, monitor.evaluations, title)
+    console.print(summary_table(f"{title}: summary", {
+        "greedy success": f"{final.success_rate:.0%} of {final.episodes} episodes",
+        "greedy mean return": f"{final.mean_return:.2f}",
+        "steps": f"{trainer.step:,} ({trainer.episode:,} episodes)",
+        "wall time": f"{wall_s:.1f} s",
+        "steps/s": f"{trainer.step / wall_s:,.0f}",
+        "run folder": str(run_dir),
+    }))
+
+
+# ---------------------------------------------------------------------------------------------
+# man eval
+# ---------------------------------------------------------------------------------------------
+
+
+def load_run(run_dir: Path) -> tuple[dict, dict]:
+    """config.json and model.pt of a run folder, or a usage error that says what is missing."""
+    if not run_dir.is_dir():
+        fail(f"{run_dir} is not a run folder")
+    for name in ("config.json", "model.pt"):
+        if not (run_dir / name).is_file():
+            fail(f"{run_dir} has no {name}; is it a finished run of 'man train'?")
+    try:
+        record = json.loads((run_dir / "config.json").read_text())
+        state = torch.load(run_dir / "model.pt", map_location="cpu", weights_only=True)
+    except Exception as error:  # any unreadable file is the same problem for the user
+        fail(f"cannot read the run in {run_dir}: {error}")
+    return record, state
+
+
+@app.command("eval")
+def eval_run(
+    run_dir: Path = typer.Argument(..., help="A run folder written by 'man train'."),
+    episodes: int = typer.Option(None, min=1, help="Greedy episodes [default: the run's --eval-episodes]."),
+    seed: int = typer.Option(None, help="Seed of episode 0 [default: the run's evaluation seed, so the run's final evaluation is repeated]."),
+    device: str = typer.Option("cpu", help="cpu, cuda or auto."),
+):
+    """Rebuild a run's env and agent, load its weights and play greedy episodes."""
+    record, state = load_run(run_dir)
+    fields = {f.name for f in dataclasses.fields(man.Config)}
+    settings = {name: record[name] for name in fields if name in record}
+    settings["hidden"], settings["device"] = tuple(settings["hidden"]), device
+    env = make_env(record["env_id"], record["env_kwargs"])
+    try:
+        config = man.Config(**settings)
+        config.validate()
+        agent = man.make_agent(env, config)
+        agent.load_state_dict(state)
+    except (ValueError, KeyError, RuntimeError) as error:
+        fail(f"the run in {run_dir} does not fit this version of man: {error}")
+    episodes = episodes or config.eval_episodes
+    mean_return, success_rate = man.evaluate(agent, env, episodes, config.eval_seed if seed is None else seed)
+    console.print(summary_table(f"{config.agent.upper()} on {record['env']}: greedy evaluation", {
+        "run folder": str(run_dir),
+        "greedy success": f"{success_rate:.0%} of {episodes} episodes",
+        "greedy mean return": f"{mean_return:.2f}",
+    }))
+
+
+def main():
+    app()
+
+
+if __name__ == "__main__":
+    main()

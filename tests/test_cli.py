@@ -1,0 +1,145 @@
+"""The ``man`` command through Typer's CliRunner: run folders, eval, and bad input."""
+
+import csv
+import json
+import textwrap
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+import cli
+
+runner = CliRunner()
+SHORT = ["--steps", "300", "--learning-starts", "100", "--eval-every", "150", "--eval-episodes", "5",
+         "--hidden", "16", "--quiet"]
+
+
+def man_(*args):
+    return runner.invoke(cli.app, [str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "maze"
+    result = man_("train", "maze", "--dims", 3, "--out", out, *SHORT)
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def test_train_writes_every_file_of_the_run_folder(run_dir):
+    assert sorted(p.name for p in run_dir.iterdir()) == sorted(cli.RUN_FILES)
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["env_id"] == "man/Maze-v0" and config["env_kwargs"] == {"dims": 3, "size": 20, "max_steps": 40}
+    assert config["hidden"] == [16] and config["steps"] == 300 and config["gamma"] == 0.99
+    assert set(config["versions"]) == {"python", "torch", "gymnasium", "man"}
+    with open(run_dir / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0]) == ["step", "episode", "return", "length", "success"]
+    assert [int(r["episode"]) for r in rows] == list(range(1, len(rows) + 1))
+    assert sum(int(r["length"]) for r in rows) <= 300
+    with open(run_dir / "eval.csv") as f:
+        evals = list(csv.DictReader(f))
+    assert [int(e["step"]) for e in evals] == [150, 300]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert {"success_rate", "mean_return", "steps", "wall_s", "steps_per_s"} <= set(summary)
+    assert summary["steps"] == 300 and float(evals[-1]["mean_return"]) == summary["mean_return"]
+    state = torch.load(run_dir / "model.pt", weights_only=True)
+    assert set(state) == {"online", "target"}
+
+
+def test_eval_repeats_the_final_evaluation(run_dir):
+    result = man_("eval", run_dir)
+    assert result.exit_code == 0, result.output
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert f"{summary['mean_return']:.2f}" in result.output
+    assert "of 5 episodes" in result.output
+    assert "of 7 episodes" in man_("eval", run_dir, "--episodes", 7).output
+
+
+def test_live_display_and_summary_table(tmp_path):
+    result = man_("train", "maze", "--out", tmp_path / "r", "--agent", "dqn", *SHORT[:-1])
+    assert result.exit_code == 0, result.output
+    assert "steps/s" in result.output and "greedy success" in result.output
+
+
+def test_paper_preset_gives_the_paper_network_and_explicit_options_win(tmp_path):
+    man_("train", "maze", "--preset", "paper", "--steps", 20, "--eval-episodes", 1, "--out", tmp_path / "a", "--quiet")
+    paper = json.loads((tmp_path / "a" / "config.json").read_text())
+    assert (paper["hidden"], paper["loss"], paper["learning_starts"]) == ([256, 512, 256], "mse", 10_000)
+    assert (paper["gamma"], paper["tau"], paper["batch_size"], paper["eps_decay_steps"]) == (0.99, 0.005, 32, 10_000)
+    man_("train", "maze", "--preset", "paper", "--hidden", "32,32", "--steps", 20, "--eval-episodes", 1,
+         "--out", tmp_path / "b", "--quiet")
+    assert json.loads((tmp_path / "b" / "config.json").read_text())["hidden"] == [32, 32]
+
+
+def test_module_colon_id_and_any_discrete_env(tmp_path, monkeypatch):
+    (tmp_path / "my_envs.py").write_text(textwrap.dedent("""
+        import gymnasium as gym
+        gym.register(id="MyWalk-v0", entry_point="gymnasium.envs.classic_control:CartPoleEnv")
+    """))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    result = man_("train", "my_envs:MyWalk-v0", "--out", tmp_path / "r", *SHORT)
+    assert result.exit_code == 0, result.output
+    assert man_("eval", tmp_path / "r").exit_code == 0
+
+
+BAD_TRAIN = {
+    "unknown env": ["nosuchenv"],
+    "unknown module": ["nosuchmodule:Env-v0"],
+    "unknown agent": ["maze", "--agent", "ppo"],
+    "unknown target": ["maze", "--target", "nope"],
+    "dims 0": ["maze", "--dims", "0"],
+    "dims abc": ["maze", "--dims", "abc"],
+    "steps 0": ["maze", "--steps", "0"],
+    "steps negative": ["maze", "--steps", "-5"],
+    "hidden malformed": ["maze", "--hidden", "64,x"],
+    "hidden zero": ["maze", "--hidden", "0"],
+    "lr negative": ["maze", "--lr", "-1"],
+    "gamma above 1": ["maze", "--gamma", "1.5"],
+    "tau zero": ["maze", "--tau", "0"],
+    "batch size 0": ["maze", "--batch-size", "0"],
+    "device unknown": ["maze", "--device", "tpu"],
+    "maze option on another env": ["CartPole-v1", "--dims", "3"],
+    "continuous actions": ["Pendulum-v1"],
+    "no env": [],
+}
+
+
+@pytest.mark.parametrize("args", BAD_TRAIN.values(), ids=BAD_TRAIN.keys())
+def test_bad_train_input_is_one_line_and_exit_2(args, tmp_path):
+    out = tmp_path / "run"
+    steps = [] if "--steps" in args else ["--steps", 10]  # were it to run, a short run
+    result = man_("train", *args, "--out", out, *steps) if args else man_("train")
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "error" in lines[0], result.stderr
+    assert not out.exists()  # nothing written
+
+
+def test_out_onto_an_existing_run_needs_force(run_dir):
+    before = {p.name: p.read_bytes() for p in run_dir.iterdir()}
+    result = man_("train", "maze", "--out", run_dir, "--steps", 10, "--quiet")
+    assert result.exit_code == 2 and "--force" in result.stderr
+    assert {p.name: p.read_bytes() for p in run_dir.iterdir()} == before
+
+
+def test_force_replaces_the_run(tmp_path):
+    out = tmp_path / "run"
+    assert man_("train", "maze", "--out", out, *SHORT).exit_code == 0
+    result = man_("train", "maze", "--out", out, "--force", "--seed", 1, *SHORT)
+    assert result.exit_code == 0 and json.loads((out / "config.json").read_text())["seed"] == 1
+
+
+@pytest.mark.parametrize("problem", ["missing folder", "no model", "corrupt model"])
+def test_bad_eval_input_is_one_line_and_exit_2(problem, run_dir, tmp_path):
+    target = tmp_path / "copy"
+    if problem != "missing folder":
+        target.mkdir()
+        (target / "config.json").write_bytes((run_dir / "config.json").read_bytes())
+    if problem == "corrupt model":
+        (target / "model.pt").write_bytes((run_dir / "model.pt").read_bytes()[:100])
+    result = man_("eval", target)
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output and len(result.stderr.strip().splitlines()) == 1

@@ -1,0 +1,162 @@
+"""Equivalence tier: the deep agent against paths that must agree with it."""
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+import man
+
+
+def batches(obs_dim, nvec, count, batch_size=16, seed=0):
+    rng = np.random.default_rng(seed)
+    for _ in range(count):
+        yield man.Batch(
+            rng.normal(size=(batch_size, obs_dim)).astype(np.float32),
+            np.stack([rng.integers(K, size=batch_size) for K in nvec], axis=-1),
+            rng.normal(size=batch_size).astype(np.float32),
+            rng.normal(size=(batch_size, obs_dim)).astype(np.float32),
+            (rng.random(batch_size) < 0.2).astype(np.float32),
+        )
+
+
+def params(agent):
+    return [p.detach().clone() for p in agent.q_online.parameters()]
+
+
+@pytest.mark.parametrize("loss", ["huber", "mse"])
+def test_man_with_one_sub_action_is_double_dqn(loss):
+    """MAN, N = 1, paper target == Double DQN: same losses, same weights after several updates."""
+    kwargs = dict(obs_dim=5, nvec=(7,), hidden=(16, 16), lr=1e-2, loss=loss, seed=3)
+    mans, ddqn, dqn = (man.Agent(agent=kind, **kwargs) for kind in ("man", "ddqn", "dqn"))
+    for batch in batches(5, (7,), 20):
+        loss_man, loss_ddqn, loss_dqn = mans.update(batch), ddqn.update(batch), dqn.update(batch)
+        assert loss_man == pytest.approx(loss_ddqn, rel=1e-6)
+    for p_man, p_ddqn in zip(params(mans), params(ddqn)):
+        torch.testing.assert_close(p_man, p_ddqn)
+    # the test can fail: DQN's max target moves the same start elsewhere
+    assert any(not torch.allclose(a, b) for a, b in zip(params(dqn), params(ddqn)))
+
+
+def separate_mlps(net: man.QNetworks):
+    """n plain nn.Sequential MLPs with the weights copied out of the stacked module."""
+    mlps = []
+    for k, K in enumerate(net.nvec):
+        layers = []
+        for layer, (weight, bias) in enumerate(zip(net.weights, net.biases)):
+            w_in = net.offsets[k] if layer == 0 else weight.shape[1]
+            w_out = K if layer == len(net.weights) - 1 else weight.shape[2]
+            linear = nn.Linear(w_in, w_out)
+            with torch.no_grad():
+                linear.weight.copy_(weight[k, :w_in, :w_out].T)
+                linear.bias.copy_(bias[k, 0, :w_out])
+            layers += [linear, nn.ReLU()]
+        mlps.append(nn.Sequential(*layers[:-1]))
+    return mlps
+
+
+def test_stacked_networks_equal_separate_mlps():
+    """One batched matmul per layer computes exactly n separate MLPs: outputs and gradients."""
+    torch.manual_seed(0)
+    net = man.QNetworks(obs_dim=4, nvec=(3, 5, 2), hidden=(8, 6))
+    mlps = separate_mlps(net)
+    s = torch.randn(10, 4)
+    a = torch.stack([torch.randint(K, (10,)) for K in (3, 5, 2)], dim=-1)
+    u = net.enrich(s, a)  # (3, 10, width)
+    q = net(u)
+    weights = torch.randn(3, 10, 5)
+    for k, K in enumerate(net.nvec):
+        u_k = u[k, :, : net.offsets[k]]
+        expected = mlps[k](u_k)
+        torch.testing.assert_close(q[k, :, :K], expected)
+        torch.testing.assert_close(net.level(k, u[k]), expected)
+        assert torch.isinf(q[k, :, K:]).all()  # padding outputs never win a max
+        (expected * weights[k, :, :K]).sum().backward()
+    sum((q[k, :, :K] * weights[k, :, :K]).sum() for k, K in enumerate(net.nvec)).backward()
+    for k, mlp in enumerate(mlps):
+        linears = [m for m in mlp if isinstance(m, nn.Linear)]
+        for layer, linear in enumerate(linears):
+            w_in, w_out = linear.weight.shape[1], linear.weight.shape[0]
+            grad = net.weights[layer].grad[k]
+            torch.testing.assert_close(grad[:w_in, :w_out], linear.weight.grad.T)
+            assert (grad[w_in:] == 0).all() and (grad[:, w_out:] == 0).all()  # padding stays zero
+
+
+def test_enriched_state_is_one_hot_of_the_earlier_sub_actions():
+    net = man.QNetworks(obs_dim=2, nvec=(3, 2, 4), hidden=(4,))
+    s = torch.tensor([[0.5, -0.5]])
+    u = net.enrich(s, torch.tensor([[2, 1, 3]]))
+    assert u[0].tolist() == [[0.5, -0.5, 0, 0, 0, 0, 0]]  # u^1 = s
+    assert u[1].tolist() == [[0.5, -0.5, 0, 0, 1, 0, 0]]  # u^2 = (s, a^1 = 2)
+    assert u[2].tolist() == [[0.5, -0.5, 0, 0, 1, 0, 1]]  # u^3 = (s, a^1 = 2, a^2 = 1)
+
+
+def test_act_follows_the_greedy_chain_of_the_batched_targets():
+    agent = man.Agent(obs_dim=3, nvec=(3, 4, 2), hidden=(8,), seed=1)
+    s = torch.randn(6, 3)
+    chain = agent.greedy(s)
+    for i in range(6):
+        assert agent.act(s[i].numpy(), explore=False).tolist() == chain[i].tolist()
+
+
+@pytest.mark.parametrize("target", man.TARGETS)
+def test_reward_enters_every_level_except_in_the_chain_reading(target):
+    agent = man.Agent(obs_dim=3, nvec=(3, 3, 3), hidden=(8,), target=target, seed=2)
+    (batch,) = batches(3, (3, 3, 3), 1)
+    s, a, r, s_next, d = (torch.as_tensor(x) for x in batch)
+    change = agent.targets(s, a, r + 1.0, s_next, d) - agent.targets(s, a, r, s_next, d)
+    expected = torch.ones_like(change) if target != "chain" else torch.tensor([0.0, 0.0, 1.0]).expand_as(change)
+    torch.testing.assert_close(change, expected)
+
+
+def test_paper_and_code_readings_differ_only_in_the_next_prefix():
+    kwargs = dict(obs_dim=3, nvec=(3, 3), hidden=(8,), seed=4)
+    paper, code = man.Agent(target="paper", **kwargs), man.Agent(target="code", **kwargs)
+    (batch,) = batches(3, (3, 3), 1, batch_size=64)
+    s, a, r, s_next, d = (torch.as_tensor(x) for x in batch)
+    greedy = paper.greedy(s_next)
+    torch.testing.assert_close(paper.targets(s, a, r, s_next, d), code.targets(s, greedy, r, s_next, d))
+    assert not torch.allclose(paper.targets(s, a, r, s_next, d), code.targets(s, a, r, s_next, d))
+
+
+def test_dqn_acts_in_sub_actions():
+    agent = man.Agent(obs_dim=2, nvec=(3, 3, 3), agent="dqn", hidden=(8,))
+    assert agent.nvec == (27,)
+    action = agent.act(np.zeros(2, np.float32), explore=False)
+    assert action.shape == (3,) and all(0 <= x < 3 for x in action)
+
+
+def test_hard_target_copy_every_c_updates():
+    agent = man.Agent(obs_dim=3, nvec=(2, 2), hidden=(8,), target_update_every=3, lr=0.1)
+    for i, batch in enumerate(batches(3, (2, 2), 6), start=1):
+        agent.update(batch)
+        same = all(torch.equal(p, q) for p, q in zip(agent.q_online.parameters(), agent.q_target.parameters()))
+        assert same == (i % 3 == 0)
+
+
+class AlwaysTruncated:
+    """A 1-D walk that never terminates and is truncated every 3 steps."""
+
+    def __init__(self):
+        import gymnasium as gym
+
+        self.observation_space = gym.spaces.Box(-1, 1, (1,), np.float32)
+        self.action_space = gym.spaces.Discrete(2)
+        self.t = 0
+
+    def reset(self, seed=None):
+        self.t = 0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        return np.full(1, self.t / 3, np.float32), 1.0, False, self.t == 3, {}
+
+
+def test_time_limit_truncation_bootstraps():
+    env = AlwaysTruncated()
+    trainer = man.Trainer(env, man.Config(steps=30, learning_starts=10, eval_episodes=1, eval_every=0,
+                                          hidden=(4,)), eval_env=AlwaysTruncated())
+    trainer.run()
+    assert trainer.episode == 10
+    assert trainer.buffer.terminated[: trainer.buffer.size].sum() == 0  # only D_t cuts, never T
