@@ -10,10 +10,12 @@ The algorithm is in ``man.py``, the environments in ``envs.py``.
 
 from __future__ import annotations
 
+import ast
 import contextlib
 import csv
 import dataclasses
 import enum
+import importlib.util
 import json
 import math
 import platform
@@ -148,6 +150,8 @@ class Monitor:
     def stats(self) -> str:
         n = len(self.recent)
         line = f"ε {self.trainer.agent.epsilon:.2f}"
+        if not math.isnan(self.trainer.last_loss):
+            line += f" · loss {self.trainer.last_loss:.3f}"
         if n:
             line += (f" · return {sum(r for r, _ in self.recent) / n:.1f}"
                      f" · success {sum(s for _, s in self.recent) / n:.0%}")
@@ -240,7 +244,7 @@ def train(
     eval_episodes: int = typer.Option(man.Config.eval_episodes, min=1, help="Episodes per greedy evaluation.", rich_help_panel=RUN),
     device: str = typer.Option(man.Config.device, help="auto, cpu or cuda.", rich_help_panel=RUN),
     threads: int = typer.Option(1, min=1, help="torch CPU threads (1 is fastest for these small nets).", rich_help_panel=RUN),
-    out: Path = typer.Option(None, help="Run folder [default: runs/<env>-<agent>-<time>].", rich_help_panel=RUN),
+    out: Path = typer.Option(None, help="Run folder (default: runs/ENV-AGENT-TIME).", rich_help_panel=RUN),
     force: bool = typer.Option(False, "--force", help="Overwrite the run in --out.", rich_help_panel=RUN),
     quiet: bool = typer.Option(False, "--quiet", help="Print only the summary.", rich_help_panel=RUN),
 ):
@@ -255,7 +259,7 @@ def train(
                     eval_every=eval_every, eval_episodes=eval_episodes, device=device)
     if preset.value == "paper":
         paper = dataclasses.asdict(man.Config.paper())
-        settings.update({name: paper[name] for name in settings if name not in given and paper[name] != getattr(man.Config, name)})
+        settings.update({name: paper[name] for name in settings if name not in given})
     torch.set_num_threads(threads)
     train_env, eval_env = make_env(env_id, env_kwargs), make_env(env_id, env_kwargs)
     try:
@@ -329,8 +333,8 @@ def load_run(run_dir: Path) -> tuple[dict, dict]:
 @app.command("eval")
 def eval_run(
     run_dir: Path = typer.Argument(..., help="A run folder written by 'man train'."),
-    episodes: int = typer.Option(None, min=1, help="Greedy episodes [default: the run's --eval-episodes]."),
-    seed: int = typer.Option(None, help="Seed of episode 0 [default: the run's evaluation seed, so the run's final evaluation is repeated]."),
+    episodes: int = typer.Option(None, min=1, help="Greedy episodes (default: the run's --eval-episodes)."),
+    seed: int = typer.Option(None, help="Seed of episode 0 (default: the run's evaluation seed, which repeats its final evaluation)."),
     device: str = typer.Option("cpu", help="cpu, cuda or auto."),
 ):
     """Rebuild a run's env and agent, load its weights and play greedy episodes."""
@@ -353,6 +357,49 @@ def eval_run(
         "greedy success": f"{success_rate:.0%} of {episodes} episodes",
         "greedy mean return": f"{mean_return:.2f}",
     }))
+
+
+# ---------------------------------------------------------------------------------------------
+# man tabular
+# ---------------------------------------------------------------------------------------------
+
+TABULAR = Path(__file__).resolve().parent / "tabular"
+
+
+def tabular_experiments() -> dict[str, Path]:
+    """The scripts of tabular/ (those without a leading underscore), by name."""
+    return {path.stem: path for path in sorted(TABULAR.glob("*.py")) if not path.name.startswith("_")}
+
+
+@app.command()
+def tabular(
+    name: str = typer.Argument(None, help="The experiment; leave it out to list them."),
+    out: Path = typer.Option(Path("runs/tabular"), help="Folder for NAME.png and NAME.csv."),
+    seed: int = typer.Option(0, help="Seed."),
+    quick: bool = typer.Option(False, "--quick", help="A small configuration, well under a minute."),
+):
+    """Run a tabular experiment of tabular/ (the same as python tabular/NAME.py)."""
+    experiments = tabular_experiments()
+    if name is None:
+        table = Table(title="Tabular experiments: man tabular NAME [--quick] [--out DIR] [--seed N]", title_justify="left")
+        table.add_column("NAME", style="bold")
+        table.add_column("what it shows")
+        for stem, path in experiments.items():
+            doc = ast.get_docstring(ast.parse(path.read_text())) or ""
+            table.add_row(stem, doc.splitlines()[0] if doc else "")
+        console.print(table)
+        return
+    if name not in experiments:
+        fail(f"no tabular experiment {name!r}; 'man tabular' lists them: {', '.join(experiments)}")
+    sys.path.insert(0, str(TABULAR))  # the scripts import their shared _common module
+    try:
+        spec = importlib.util.spec_from_file_location(f"tabular_{name}", experiments[name])
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        module.run(out=out, seed=seed, quick=quick)
+    finally:
+        sys.path.remove(str(TABULAR))
+    console.print(f"wrote {out / (name + '.png')} and {out / (name + '.csv')}")
 
 
 def main():

@@ -455,8 +455,8 @@ class Agent:
             if self.updates % self.target_update_every == 0:
                 self.q_target.load_state_dict(self.q_online.state_dict())
             return
-        for p_target, p_online in zip(self.q_target.parameters(), self.q_online.parameters()):
-            p_target.lerp_(p_online, self.tau)
+        # one call for all tensors: θ⁻ + τ (θ − θ⁻)
+        torch._foreach_lerp_(list(self.q_target.parameters()), list(self.q_online.parameters()), self.tau)
 
     def state_dict(self):
         return {"online": self.q_online.state_dict(), "target": self.q_target.state_dict()}

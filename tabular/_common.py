@@ -1,0 +1,146 @@
+"""What the tabular experiments share: the maze with a fixed target as a small finite MDP,
+value iteration, training loops, evaluation, and the --out/--seed/--quick command line.
+
+Not an experiment itself (``man tabular`` lists only the files without a leading underscore).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import itertools
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+import envs
+import man
+
+
+def maze(dims, size, max_steps=None, target=None) -> envs.MazeEnv:
+    """A maze whose target is fixed (the far corner unless given), so the position is the state."""
+    target = target if target is not None else (size - 1,) * dims
+    return envs.MazeEnv(dims, size, max_steps or 2 * size * dims, target=target)
+
+
+def state(env) -> tuple[int, ...]:
+    return tuple(int(x) for x in env.position)
+
+
+def states(env) -> list[tuple[int, ...]]:
+    """Every non-terminal state: the cells other than the target."""
+    target = tuple(int(x) for x in env.fixed_target)
+    return [s for s in itertools.product(range(env.size), repeat=env.dims) if s != target]
+
+
+def value_iteration(env, gamma, tol=1e-10) -> dict:
+    """``V*(s) = max_a [r(s, a) + γ V*(s')]`` of the flat MDP (3^dims joint actions), by sweeps
+    until no value moves more than ``tol``. Leaving the grid (−10) and reaching the target
+    (+100) are terminal. Returns {state: V*(state)}."""
+    target = np.array(env.fixed_target)
+    cells = np.array(states(env))  # (S, dims)
+    moves = np.array(list(itertools.product((-1, 0, 1), repeat=env.dims)))  # (A, dims)
+    nxt = cells[:, None, :] + moves[None]  # (S, A, dims)
+    off = (nxt < 0).any(-1) | (nxt >= env.size).any(-1)
+    hit = (nxt == target).all(-1)
+    reward = np.abs(cells - target).sum(-1)[:, None] - np.abs(nxt - target).sum(-1)  # d before − d after
+    reward = np.where(off, -10.0, np.where(hit, 100.0, reward))
+    index = {s: i for i, s in enumerate(map(tuple, cells))}
+    nxt_i = np.array([[index.get(tuple(c), -1) for c in row] for row in nxt])  # -1: terminal
+    v = np.zeros(len(cells) + 1)  # the last entry is every terminal state's value, 0
+    while True:
+        q = reward + gamma * np.where(off | hit, 0.0, v[nxt_i])  # (S, A)
+        new = q.max(-1)
+        if np.abs(new - v[:-1]).max() < tol:
+            return {s: new[i] for s, i in index.items()}
+        v[:-1] = new
+
+
+def episode(agent, env, explore=True, learn=True) -> tuple[bool, int]:
+    """One episode from a random start; returns (success, updates)."""
+    env.reset()
+    updates, done, info = 0, False, {}
+    while not done:
+        s = state(env)
+        a = agent.act(s, explore)
+        _, r, terminated, truncated, info = env.step(a)
+        if learn:
+            agent.update(s, a, r, state(env), terminated)
+            updates += 1
+        done = terminated or truncated
+    return bool(info["is_success"]), updates
+
+
+def random_transitions(env, count, rng):
+    """``count`` transitions of the uniformly random policy from uniformly random states."""
+    env.reset()
+    cells = states(env)
+    for _ in range(count):
+        s = cells[rng.integers(len(cells))]
+        env.position = np.array(s)
+        a = tuple(int(x) for x in rng.integers(3, size=env.dims))
+        _, r, terminated, _, _ = env.step(a)
+        yield s, a, r, state(env), terminated
+
+
+def greedy_success(agent, env) -> float:
+    """Fraction of start cells from which the greedy policy reaches the target within
+    ``env.max_steps`` steps. The greedy policy and the maze are deterministic, so one step from
+    every cell gives the whole map, and each start is then followed on the map."""
+    env.reset()
+    step = {}
+    for s in states(env):
+        env.position = np.array(s)
+        _, _, terminated, _, info = env.step(agent.act(s, explore=False))
+        step[s] = "win" if info["is_success"] else "lose" if terminated else state(env)
+    wins = 0
+    for s in step:
+        for _ in range(env.max_steps):
+            s = step[s]
+            if s in ("win", "lose"):
+                break
+        wins += s == "win"
+    return wins / len(step)
+
+
+def max_error(agent, v_star) -> float:
+    """``max_s |V^1(s) − V*(s)|`` with ``V^1(s) = max_a Q^1(s, a)``."""
+    return max(abs(agent.q(s).max() - v) for s, v in v_star.items())
+
+
+def agents(dims, seed, alpha, gamma, epsilon):
+    """The compared learners: MA-Q with each target reading, and flat Q-learning."""
+    made = {f"MA-Q {t}": man.TabularMAQ((3,) * dims, alpha, gamma, epsilon, t, seed) for t in man.TARGETS}
+    made["flat Q"] = man.TabularQ((3,) * dims, alpha, gamma, epsilon, seed)
+    return made
+
+
+def command_line(doc: str, run):
+    """``python tabular/<name>.py [--out DIR] [--seed N] [--quick]``."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("runs/tabular"), help="folder for <name>.png and <name>.csv")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--quick", action="store_true", help="a small configuration, well under a minute")
+    args = parser.parse_args()
+    run(out=args.out, seed=args.seed, quick=args.quick)
+
+
+def save(out: Path, name: str, rows: list[dict], figure):
+    """Write ``out/name.csv`` (rows) and ``out/name.png`` (the figure)."""
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / f"{name}.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    figure.savefig(out / f"{name}.png", dpi=120)
+
+
+def show(title: str, rows: list[dict]):
+    table = Table(title=title, title_justify="left")
+    for column in rows[0]:
+        table.add_column(column, justify="right" if isinstance(rows[0][column], (int, float)) else "left")
+    for row in rows:
+        table.add_row(*(f"{v:.4g}" if isinstance(v, float) else str(v) for v in row.values()))
+    Console().print(table)
