@@ -11,9 +11,12 @@ budget of updates, under two behaviours:
 
 Plotted against updates: ``max_s |V^1(s) − V*(s)|`` with ``V^1(s) = max_a Q^1(s, a)`` (left)
 and the greedy success rate over every start cell (right). What to look for: ``chain`` is
-Q-learning on the sequentialised MDP (Lemma 2) and its error falls to zero like flat
-Q-learning's; ``paper`` and ``code`` bootstrap ``Q^k`` from ``Q^{k+1}`` one step *later*, so
-their fixed point is not V*: their error stops at a bias, whose size the table reports.
+Q-learning on the sequentialised MDP and its error falls to zero (machine precision), as flat
+Q-learning's does. ``paper`` and ``code`` do not converge to V*: Q^1(s, a^1) is indexed by
+a^1 alone, but its target r_t + γ V^2(u^2_{t+1}) depends on the later sub-actions a^2..a^n of
+the transition, so the table learns their *average under the behaviour*, not their max. The
+error stays at tens of reward units, larger under uniform behaviour than under ε-greedy, and
+with a constant α the greedy policy keeps changing.
 """
 
 import matplotlib

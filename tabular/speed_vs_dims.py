@@ -1,7 +1,7 @@
 """Learning speed against dimension: Multi-Action Q-learning against flat Q-learning.
 
 The tabular version of the paper's maze figure (Section V-A). On mazes of 1 to 4 dimensions
-(fixed target in the far corner, random starts), each learner acts ε-greedily and learns
+(size 4, fixed target in the far corner, random starts), each learner acts ε-greedily and learns
 episode after episode until its greedy policy reaches the target from every start cell. The
 flat table has 3^N actions per state; MA-Q has N tables of 3 values, indexed by the enriched
 state ``u^k = (s, a^{1:k-1})`` (Definition 2). Reported: episodes and updates until greedy
@@ -35,7 +35,7 @@ def episodes_to_solve(agent, env, budget, check_every):
 
 
 def run(out, seed=0, quick=False):
-    dims_list, size, seeds, budget = ((1, 2, 3), 4, 2, 2_000) if quick else ((1, 2, 3, 4), 5, 5, 20_000)
+    dims_list, size, seeds, budget = ((1, 2, 3), 3, 2, 2_000) if quick else ((1, 2, 3, 4), 4, 3, 15_000)
     rows = []
     for dims in dims_list:
         for name, make in LEARNERS.items():
@@ -43,7 +43,7 @@ def run(out, seed=0, quick=False):
             for s in range(seed, seed + seeds):
                 env = maze(dims, size)
                 env.reset(seed=s)
-                results.append(episodes_to_solve(make(dims, s), env, budget, check_every=10))
+                results.append(episodes_to_solve(make(dims, s), env, budget, check_every=20))
             solved = [r for r in results if r is not None]
             episodes = np.array([r[0] for r in solved]) if solved else np.array([np.nan])
             updates = np.array([r[1] for r in solved]) if solved else np.array([np.nan])
