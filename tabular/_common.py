@@ -37,23 +37,24 @@ def states(env) -> list[tuple[int, ...]]:
 
 
 def value_iteration(env, gamma, tol=1e-10) -> dict:
-    """``V*(s) = max_a [r(s, a) + γ V*(s')]`` of the flat MDP (3^dims joint actions), by sweeps
-    until no value moves more than ``tol``. Leaving the grid (−10) and reaching the target
-    (+100) are terminal. Returns {state: V*(state)}."""
-    target = np.array(env.fixed_target)
-    cells = np.array(states(env))  # (S, dims)
-    moves = np.array(list(itertools.product((-1, 0, 1), repeat=env.dims)))  # (A, dims)
-    nxt = cells[:, None, :] + moves[None]  # (S, A, dims)
-    off = (nxt < 0).any(-1) | (nxt >= env.size).any(-1)
-    hit = (nxt == target).all(-1)
-    reward = np.abs(cells - target).sum(-1)[:, None] - np.abs(nxt - target).sum(-1)  # d before − d after
-    reward = np.where(off, -10.0, np.where(hit, 100.0, reward))
-    index = {s: i for i, s in enumerate(map(tuple, cells))}
-    nxt_i = np.array([[index.get(tuple(c), -1) for c in row] for row in nxt])  # -1: terminal
-    v = np.zeros(len(cells) + 1)  # the last entry is every terminal state's value, 0
+    """``V*(s) = max_a [r(s, a) + γ (1 − D) V*(s')]`` of the flat MDP (3^dims joint actions),
+    by sweeps until no value moves more than ``tol``. The model (r, s', D) is read off the env
+    itself, one ``step`` per state and joint action. Returns {state: V*(state)}."""
+    cells = states(env)
+    index = {s: i for i, s in enumerate(cells)}
+    joint = list(itertools.product(range(3), repeat=env.dims))
+    reward = np.zeros((len(cells), len(joint)))
+    nxt = np.full((len(cells), len(joint)), len(cells))  # len(cells): a terminal state, value 0
+    env.reset()
+    for i, s in enumerate(cells):
+        for j, a in enumerate(joint):
+            env.position = np.array(s)
+            _, reward[i, j], terminated, _, _ = env.step(a)
+            if not terminated:
+                nxt[i, j] = index[state(env)]
+    v = np.zeros(len(cells) + 1)
     while True:
-        q = reward + gamma * np.where(off | hit, 0.0, v[nxt_i])  # (S, A)
-        new = q.max(-1)
+        new = (reward + gamma * v[nxt]).max(axis=-1)  # (S,): the Bellman optimality backup
         if np.abs(new - v[:-1]).max() < tol:
             return {s: new[i] for s, i in index.items()}
         v[:-1] = new
