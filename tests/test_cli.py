@@ -143,3 +143,15 @@ def test_bad_eval_input_is_one_line_and_exit_2(problem, run_dir, tmp_path):
     result = man_("eval", target)
     assert result.exit_code == 2, result.output
     assert "Traceback" not in result.output and len(result.stderr.strip().splitlines()) == 1
+
+
+def test_same_seed_gives_bitwise_identical_runs_on_cpu(tmp_path):
+    def run(name, seed):
+        out = tmp_path / name
+        assert man_("train", "maze", "--dims", 3, "--seed", seed, "--out", out, *SHORT).exit_code == 0
+        return (out / "metrics.csv").read_bytes(), torch.load(out / "model.pt", weights_only=True)
+
+    (metrics_a, model_a), (metrics_b, model_b), (metrics_c, _) = run("a", 5), run("b", 5), run("c", 6)
+    assert metrics_a == metrics_b and metrics_a != metrics_c
+    for part in ("online", "target"):
+        assert all(torch.equal(model_a[part][k], model_b[part][k]) for k in model_a[part])
