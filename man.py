@@ -420,7 +420,8 @@ class Agent:
             q_next_online, q_next_target = self.q_online(u_next)[0], self.q_target(u_next)[0]
             return ddqn_target(r, terminated, self.gamma, q_next_online, q_next_target)[:, None]
         if self.target == "chain":
-            v1_next = self.values(s_next, a)[:, 0]  # level 1 at s_{t+1}: no prefix involved
+            u1_next = self.q_target.enrich(s_next, a)[0]  # (B, width): u^1_{t+1} = s_{t+1}
+            v1_next = double_q(self.q_online.level(0, u1_next), self.q_target.level(0, u1_next))
             return chain_target(r, terminated, self.gamma, self.values(s, a), v1_next)
         prefix = None if self.target == "paper" else a  # paper: greedy chain; code: own a_t
         return man_target(r, terminated, self.gamma, self.values(s_next, prefix))

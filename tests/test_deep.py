@@ -160,3 +160,15 @@ def test_time_limit_truncation_bootstraps():
     trainer.run()
     assert trainer.episode == 10
     assert trainer.buffer.terminated[: trainer.buffer.size].sum() == 0  # only D_t cuts, never T
+
+
+def test_chain_reading_deep_target_by_its_definition():
+    """k < n: the same-step value of level k+1; k = n: r + γ (1 − D) V^1(s_{t+1})."""
+    agent = man.Agent(obs_dim=3, nvec=(3, 2, 4), hidden=(8,), target="chain", seed=5)
+    (batch,) = batches(3, (3, 2, 4), 1)
+    s, a, r, s_next, d = (torch.as_tensor(x) for x in batch)
+    y = agent.targets(s, a, r, s_next, d)
+    with torch.no_grad():
+        v_now, v_next = agent.values(s, a), agent.values(s_next, a)
+    torch.testing.assert_close(y[:, :2], v_now[:, 1:])
+    torch.testing.assert_close(y[:, 2], r + agent.gamma * (1 - d) * v_next[:, 0])
