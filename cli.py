@@ -18,7 +18,10 @@ import enum
 import importlib.util
 import json
 import math
+import os
+import pickle
 import platform
+import signal
 import sys
 import time
 from collections import deque
@@ -118,21 +121,64 @@ class SpeedColumn(ProgressColumn):
         return Text(f"{task.speed:,.0f} steps/s" if task.speed else "… steps/s", style="cyan")
 
 
-class Monitor:
-    """Receives the training loop's events: writes metrics.csv and eval.csv row by row and
-    keeps the live display up to date."""
+def rows_until(path: Path, step: int) -> list[list[str]]:
+    """The data rows of a run's CSV whose step is at most ``step``, as written."""
+    with open(path, newline="") as f:
+        return [row for row in list(csv.reader(f))[1:] if row and int(row[0]) <= step]
 
-    def __init__(self, run_dir: Path, trainer: man.Trainer, progress: Progress | None, task):
-        self.trainer, self.progress, self.task = trainer, progress, task
+
+def save_checkpoint(run_dir: Path, trainer: man.Trainer):
+    """checkpoint.pt, written to a temporary file and renamed: a crash in the middle of a write
+    leaves the previous checkpoint whole. Weights that are no longer finite are never saved."""
+    if not all(torch.isfinite(p).all() for p in trainer.agent.q_online.parameters()):
+        raise man.Diverged(f"the weights stopped being finite by step {trainer.step}")
+    tmp = run_dir / "checkpoint.pt.tmp"
+    torch.save(trainer.state_dict(), tmp)
+    os.replace(tmp, run_dir / "checkpoint.pt")
+
+
+def load_checkpoint(run_dir: Path) -> tuple[dict, dict]:
+    """config.json and checkpoint.pt of a run to resume, or a usage error saying what is wrong."""
+    if not run_dir.is_dir():
+        fail(f"--resume {run_dir}: no such run folder")
+    for name in ("config.json", "checkpoint.pt"):
+        if not (run_dir / name).is_file():
+            fail(f"--resume {run_dir}: it has no {name}, so there is nothing to resume")
+    try:
+        record = json.loads((run_dir / "config.json").read_text())
+        state = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=True)
+    except Exception as error:  # truncated or corrupt: the same fix for the user
+        fail(f"--resume {run_dir}: the checkpoint cannot be read ({type(error).__name__}); it is damaged")
+    if not isinstance(state, dict) or state.get("format") != man.CHECKPOINT_FORMAT:
+        fail(f"--resume {run_dir}: checkpoint format {state.get('format') if isinstance(state, dict) else '?'}"
+             f", this man reads format {man.CHECKPOINT_FORMAT}")
+    return record, state
+
+
+class Monitor:
+    """Receives the training loop's events: writes metrics.csv and eval.csv row by row, saves
+    checkpoints and keeps the live display up to date. On resume it keeps the rows up to the
+    checkpoint's step and drops any written after it."""
+
+    def __init__(self, run_dir: Path, trainer: man.Trainer, progress: Progress | None, task, resume=False):
+        self.run_dir, self.trainer, self.progress, self.task = run_dir, trainer, progress, task
+        kept_metrics = rows_until(run_dir / "metrics.csv", trainer.step) if resume else []
+        kept_evals = rows_until(run_dir / "eval.csv", trainer.step) if resume else []
+        self.episodes = [man.Episode(int(r[0]), int(r[1]), float(r[2]), int(r[3]), r[4] == "1") for r in kept_metrics]
+        self.evaluations = [man.Evaluation(int(r[0]), float(r[1]), float(r[2]), int(r[3])) for r in kept_evals]
         self.metrics_file = open(run_dir / "metrics.csv", "w", newline="")
         self.eval_file = open(run_dir / "eval.csv", "w", newline="")
         self.metrics, self.evals = csv.writer(self.metrics_file), csv.writer(self.eval_file)
-        self.metrics.writerow(["step", "episode", "return", "length", "success"])
-        self.evals.writerow(["step", "mean_return", "success_rate", "episodes"])
-        self.recent = deque(maxlen=100)  # (return, success) of the last training episodes
-        self.episodes, self.evaluations = [], []
+        self.metrics.writerows([["step", "episode", "return", "length", "success"], *kept_metrics])
+        self.evals.writerows([["step", "mean_return", "success_rate", "episodes"], *kept_evals])
+        self.recent = deque(((e.return_, e.success) for e in self.episodes), maxlen=100)
 
     def __call__(self, event):
+        if isinstance(event, man.Checkpoint):
+            self.metrics_file.flush()
+            self.eval_file.flush()
+            save_checkpoint(self.run_dir, self.trainer)
+            return
         if isinstance(event, man.Episode):
             self.metrics.writerow([event.step, event.episode, event.return_, event.length, int(event.success)])
             self.episodes.append(event)
@@ -221,7 +267,7 @@ def summary_table(title: str, rows: dict) -> Table:
 @app.command()
 def train(
     ctx: typer.Context,
-    env: str = typer.Argument(..., help="maze, or any gymnasium id; 'module:Env-v0' imports module first."),
+    env: str = typer.Argument(None, help="maze, or any gymnasium id; 'module:Env-v0' imports module first. Not with --resume."),
     dims: int = typer.Option(2, min=1, help="Maze dimensions N (3^N joint actions).", rich_help_panel=MAZE),
     size: int = typer.Option(20, min=2, help="Cells per maze axis.", rich_help_panel=MAZE),
     max_steps: int = typer.Option(40, min=1, help="Maze episode length (truncation).", rich_help_panel=MAZE),
@@ -244,59 +290,99 @@ def train(
     eval_episodes: int = typer.Option(man.Config.eval_episodes, min=1, help="Episodes per greedy evaluation.", rich_help_panel=RUN),
     device: str = typer.Option(man.Config.device, help="auto, cpu or cuda.", rich_help_panel=RUN),
     threads: int = typer.Option(1, min=1, help="torch CPU threads (1 is fastest for these small nets).", rich_help_panel=RUN),
+    checkpoint_every: int = typer.Option(10_000, min=0, help="Write checkpoint.pt every that many steps (0: only on Ctrl-C).", rich_help_panel=RUN),
+    resume: Path = typer.Option(None, help="Continue this run folder from its checkpoint; only --steps (raised) and --quiet may be given beside it.", rich_help_panel=RUN),
     out: Path = typer.Option(None, help="Run folder (default: runs/ENV-AGENT-TIME).", rich_help_panel=RUN),
     force: bool = typer.Option(False, "--force", help="Overwrite the run in --out.", rich_help_panel=RUN),
     quiet: bool = typer.Option(False, "--quiet", help="Print only the summary.", rich_help_panel=RUN),
 ):
     """Train an agent on an env; writes a run folder (README: 'The run folder')."""
     given = {name for name in ctx.params if ctx.get_parameter_source(name).name != "DEFAULT"}
-    env_id, env_kwargs = env_spec(env, {"dims": dims, "size": size, "max_steps": max_steps},
-                                  given & {"dims", "size", "max_steps"})
-    settings = dict(agent=agent.value, target=target.value, hidden=parse_hidden(hidden), lr=lr,
-                    gamma=gamma, tau=tau, target_update_every=target_update_every,
-                    batch_size=batch_size, buffer_size=buffer_size, learning_starts=learning_starts,
-                    eps_decay_steps=eps_decay_steps, loss=loss.value, steps=steps, seed=seed,
-                    eval_every=eval_every, eval_episodes=eval_episodes, device=device)
-    if preset.value == "paper":
-        paper = dataclasses.asdict(man.Config.paper())
-        settings.update({name: paper[name] for name in settings if name not in given})
+    if resume is not None:
+        record, state = load_checkpoint(resume)
+        changed = sorted(given - {"resume", "steps", "quiet"})
+        if changed:
+            fail(f"{'ENV' if changed[0] == 'env' else '--' + changed[0].replace('_', '-')} would change the "
+                 "resumed run: beside --resume only --steps (raised) and --quiet may be given")
+        if steps < record["steps"] and "steps" in given:
+            fail(f"--steps {steps} is below the run's {record['steps']}: a resumed run can only be lengthened")
+        env, env_id, env_kwargs, threads = record["env"], record["env_id"], record["env_kwargs"], record["threads"]
+        settings = {f.name: record[f.name] for f in dataclasses.fields(man.Config) if f.name in record}
+        settings["hidden"] = tuple(settings["hidden"])
+        settings["steps"] = steps if "steps" in given else record["steps"]
+    else:
+        if env is None:
+            fail("give an ENV to train on, or --resume RUN_DIR")
+        env_id, env_kwargs = env_spec(env, {"dims": dims, "size": size, "max_steps": max_steps},
+                                      given & {"dims", "size", "max_steps"})
+        settings = dict(agent=agent.value, target=target.value, hidden=parse_hidden(hidden), lr=lr,
+                        gamma=gamma, tau=tau, target_update_every=target_update_every,
+                        batch_size=batch_size, buffer_size=buffer_size, learning_starts=learning_starts,
+                        eps_decay_steps=eps_decay_steps, loss=loss.value, steps=steps, seed=seed,
+                        eval_every=eval_every, eval_episodes=eval_episodes, device=device,
+                        checkpoint_every=checkpoint_every)
+        if preset.value == "paper":
+            paper = dataclasses.asdict(man.Config.paper())
+            settings.update({name: paper[name] for name in settings if name not in given})
     torch.set_num_threads(threads)
     train_env, eval_env = make_env(env_id, env_kwargs), make_env(env_id, env_kwargs)
     try:
         config = man.Config(**settings)
         trainer = man.Trainer(train_env, config, eval_env)
+        pickle.dumps(train_env)  # a checkpoint holds the env: find out now, not at Ctrl-C
     except ValueError as error:
         fail(str(error))
-
-    run_dir = run_folder(out, env, config.agent, force)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    for name in RUN_FILES:  # --force: nothing of the old run may survive beside the new one
-        (run_dir / name).unlink(missing_ok=True)
-    record = {"env": env, "env_id": env_id, "env_kwargs": env_kwargs, "preset": preset.value,
+    except Exception as error:
+        fail(f"env {env_id!r} cannot be saved in a checkpoint ({error}); man train needs envs that pickle")
+    if resume is not None:
+        if state.get("env_id") != env_id:
+            fail(f"--resume {resume}: the checkpoint comes from env {state.get('env_id')!r}, the run's config.json says {env_id!r}")
+        try:
+            trainer.load_state_dict(state)
+        except (ValueError, KeyError, RuntimeError) as error:
+            fail(f"--resume {resume}: the checkpoint does not fit the run's config.json ({error})")
+        run_dir = resume
+    else:
+        run_dir = run_folder(out, env, config.agent, force)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        for name in (*RUN_FILES, "checkpoint.pt"):  # --force: nothing of the old run may survive
+            (run_dir / name).unlink(missing_ok=True)
+    record = {"env": env, "env_id": env_id, "env_kwargs": env_kwargs, "preset": preset.value if resume is None else record["preset"],
               "threads": threads, **dataclasses.asdict(config), "versions": versions()}
     (run_dir / "config.json").write_text(json.dumps(record, indent=2) + "\n")
 
-    title = f"{config.agent.upper()} on {env}" + (f" {dims}-D" if env in envs.ENVS else "")
+    title = f"{config.agent.upper()} on {env}" + (f" {env_kwargs['dims']}-D" if env in envs.ENVS else "")
     progress = None if quiet else Progress(
         TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), SpeedColumn(),
         TimeRemainingColumn(), console=console)
-    task = progress.add_task(title, total=config.steps) if progress else None
-    monitor = Monitor(run_dir, trainer, progress, task)
+    task = progress.add_task(title, total=config.steps, completed=trainer.step) if progress else None
+    monitor = Monitor(run_dir, trainer, progress, task, resume=resume is not None)
     live = Live(Group(progress, monitor), console=console) if progress else contextlib.nullcontext()
-    start = time.perf_counter()
+    interrupted = []
+    previous_handler = signal.signal(signal.SIGINT, lambda signum, frame: interrupted.append(signum))
+    start, start_step = time.perf_counter(), trainer.step
     try:
         with live:
-            final = trainer.run(monitor)
+            final = trainer.run(monitor, stop=lambda: bool(interrupted))
         if progress and not console.is_terminal:
             console.print()  # a live display that is not a terminal ends without a newline
+        if final is None:  # Ctrl-C: the current step is done, save it
+            monitor.close()
+            save_checkpoint(run_dir, trainer)
+            typer.echo(f"interrupted at step {trainer.step:,}; checkpoint written. Resume with: man train --resume {run_dir}", err=True)
+            raise typer.Exit(130)
+    except man.Diverged as error:
+        typer.echo(f"man train: error: {error}; training stopped, the last good checkpoint is kept in {run_dir}", err=True)
+        raise typer.Exit(1)
     finally:
+        signal.signal(signal.SIGINT, previous_handler)
         monitor.close()
     wall_s = time.perf_counter() - start
 
     torch.save(trainer.agent.state_dict(), run_dir / "model.pt")
     summary = {"success_rate": final.success_rate, "mean_return": final.mean_return,
                "eval_episodes": final.episodes, "steps": trainer.step, "episodes": trainer.episode,
-               "wall_s": round(wall_s, 2), "steps_per_s": round(trainer.step / wall_s, 1),
+               "wall_s": round(wall_s, 2), "steps_per_s": round((trainer.step - start_step) / wall_s, 1),
                "device": str(trainer.agent.device)}
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     plot(run_dir, monitor.episodes, monitor.evaluations, title)
@@ -305,7 +391,7 @@ def train(
         "greedy mean return": f"{final.mean_return:.2f}",
         "steps": f"{trainer.step:,} ({trainer.episode:,} episodes)",
         "wall time": f"{wall_s:.1f} s",
-        "steps/s": f"{trainer.step / wall_s:,.0f}",
+        "steps/s": f"{(trainer.step - start_step) / wall_s:,.0f}",
         "run folder": str(run_dir),
     }))
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import copy
 import math
+import pickle
 from dataclasses import dataclass, field
 from typing import Callable, NamedTuple
 
@@ -32,6 +33,7 @@ import torch.nn.functional as F
 from torch import nn
 
 __version__ = "0.1.0"
+CHECKPOINT_FORMAT = 1  # bump when Trainer.state_dict changes shape
 
 AGENTS = ("man", "dqn", "ddqn")
 TARGETS = ("paper", "code", "chain")
@@ -460,7 +462,19 @@ class Agent:
         torch._foreach_lerp_(list(self.q_target.parameters()), list(self.q_online.parameters()), self.tau)
 
     def state_dict(self):
+        """The weights: what ``model.pt`` holds."""
         return {"online": self.q_online.state_dict(), "target": self.q_target.state_dict()}
+
+    def training_state(self) -> dict:
+        """The weights and everything else that learning changes: optimiser, RNG, counters."""
+        return {**self.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "rng": self.rng.bit_generator.state, "updates": self.updates, "epsilon": self.epsilon}
+
+    def load_training_state(self, state):
+        self.load_state_dict(state)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.rng.bit_generator.state = state["rng"]
+        self.updates, self.epsilon = state["updates"], state["epsilon"]
 
     def load_state_dict(self, state):
         self.q_online.load_state_dict(state["online"])
@@ -474,6 +488,8 @@ class Agent:
 
 class ReplayBuffer:
     """Uniform experience replay (Section III-A) in preallocated numpy arrays."""
+
+    FIELDS = ("s", "a", "r", "s_next", "terminated")
 
     def __init__(self, capacity, obs_dim, n):
         self.s = np.zeros((capacity, obs_dim), np.float32)
@@ -535,6 +551,9 @@ class Config:
     """Greedy evaluation every that many steps (0: only at the end)."""
     eval_episodes: int = 100
     """Episodes of each greedy evaluation."""
+    checkpoint_every: int = 0
+    """Emit a :class:`Checkpoint` event every that many steps (0: never); the caller saves
+    ``Trainer.state_dict()``."""
     eval_seed: int = 1_000_000
     """Evaluation episode i resets its env with seed ``eval_seed + i``: every evaluation, of
     every run and agent, sees the same episodes."""
@@ -560,7 +579,7 @@ class Config:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, not {getattr(self, name)}")
-        for name in ("learning_starts", "eps_decay_steps", "eval_every", "target_update_every"):
+        for name in ("learning_starts", "eps_decay_steps", "eval_every", "target_update_every", "checkpoint_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be at least 0, not {getattr(self, name)}")
         if not self.hidden or min(self.hidden) < 1:
@@ -642,6 +661,16 @@ class Evaluation(NamedTuple):
     episodes: int
 
 
+class Checkpoint(NamedTuple):
+    """A point where the run can be saved (``Config.checkpoint_every``)."""
+
+    step: int
+
+
+class Diverged(RuntimeError):
+    """The loss became NaN or infinite."""
+
+
 def evaluate(agent, env, episodes, seed) -> tuple[float, float]:
     """Greedy (ε = 0) episodes; episode i resets with ``seed + i``.
     Returns (mean return, success rate), success from ``info["is_success"]``."""
@@ -662,8 +691,11 @@ def evaluate(agent, env, episodes, seed) -> tuple[float, float]:
 class Trainer:
     """The one training loop for every agent (Algorithm 1): act, store, sample, update.
 
-    ``callback(event)`` receives an :class:`Episode` after every training episode and an
-    :class:`Evaluation` after every greedy evaluation (the last one at the end of the run).
+    ``callback(event)`` receives an :class:`Episode` after every training episode, an
+    :class:`Evaluation` after every greedy evaluation (the last one at the end of the run) and
+    a :class:`Checkpoint` every ``config.checkpoint_every`` steps. ``state_dict()`` and
+    ``load_state_dict()`` save and restore all of a run, so that a resumed run continues
+    exactly as the uninterrupted one would (same episodes, same weights).
     """
 
     def __init__(self, env, config: Config, eval_env=None):
@@ -675,33 +707,45 @@ class Trainer:
         self.buffer = ReplayBuffer(config.buffer_size, obs_dim, len(nvec))
         self.rng = np.random.default_rng(config.seed + 1)  # replay sampling
         self.step = self.episode = 0
+        self.obs, self.episode_return, self.episode_length = None, 0.0, 0  # the episode under way
         self.last_loss = math.nan
 
-    def run(self, callback: Callable | None = None) -> Evaluation:
-        """Train for ``config.steps`` environment steps; returns the final greedy evaluation."""
+    def run(self, callback: Callable | None = None, stop: Callable | None = None) -> Evaluation | None:
+        """Train until ``config.steps`` environment steps; returns the final greedy evaluation.
+
+        ``stop()`` is asked before every step; when it says True the run returns None at once,
+        between two steps, and can go on later from ``state_dict()``. Raises :class:`Diverged`
+        when the loss stops being finite.
+        """
         c, agent, emit = self.config, self.agent, callback or (lambda event: None)
-        obs, _ = self.env.reset(seed=c.seed)
-        episode_return, episode_length = 0.0, 0
+        if self.obs is None:
+            self.obs, _ = self.env.reset(seed=c.seed)
         while self.step < c.steps:
+            if stop is not None and stop():
+                return None
             agent.epsilon = linear_schedule(self.step, c.eps_start, c.eps_end, c.eps_decay_steps)
-            a = agent.act(obs)
+            a = agent.act(self.obs)
             obs_next, reward, terminated, truncated, info = self.env.step(env_action(self.env.action_space, a))
             # obs_next is the true s_{t+1} even at truncation, which bootstraps (only D_t cuts)
-            self.buffer.add(obs, a, reward, obs_next, terminated)
+            self.buffer.add(self.obs, a, reward, obs_next, terminated)
             self.step += 1
-            episode_return += float(reward)
-            episode_length += 1
+            self.episode_return += float(reward)
+            self.episode_length += 1
             if self.step > c.learning_starts and self.step % c.train_every == 0:
                 self.last_loss = agent.update(self.buffer.sample(c.batch_size, self.rng))
-            obs = obs_next
+                if not math.isfinite(self.last_loss):
+                    raise Diverged(f"the loss became {self.last_loss} at step {self.step}")
+            self.obs = obs_next
             if terminated or truncated:
                 self.episode += 1
-                emit(Episode(self.step, self.episode, episode_return, episode_length,
+                emit(Episode(self.step, self.episode, self.episode_return, self.episode_length,
                              bool(info.get("is_success", False))))
-                obs, _ = self.env.reset()
-                episode_return, episode_length = 0.0, 0
+                self.obs, _ = self.env.reset()
+                self.episode_return, self.episode_length = 0.0, 0
             if c.eval_every and self.step % c.eval_every == 0 and self.step < c.steps:
                 emit(self.evaluate())
+            if c.checkpoint_every and self.step % c.checkpoint_every == 0:
+                emit(Checkpoint(self.step))
         final = self.evaluate()
         emit(final)
         return final
@@ -710,6 +754,48 @@ class Trainer:
         episodes = episodes or self.config.eval_episodes
         mean_return, success_rate = evaluate(self.agent, self.eval_env, episodes, self.config.eval_seed)
         return Evaluation(self.step, mean_return, success_rate, episodes)
+
+    def state_dict(self) -> dict:
+        """All of the run, as tensors and plain values (``torch.load(weights_only=True)`` reads
+        it): the agent's training state, the replay buffer, the counters, the episode under way,
+        every RNG, and the training env itself, pickled (its position and its RNG). The
+        evaluation env needs nothing: every evaluation reseeds it."""
+        b = self.buffer
+        try:
+            env = pickle.dumps(self.env)
+        except Exception as error:
+            raise ValueError(f"this env cannot be saved in a checkpoint (pickle: {error})") from error
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "env_id": getattr(self.env.spec, "id", None),
+            "step": self.step, "episode": self.episode,
+            "obs": None if self.obs is None else torch.as_tensor(np.asarray(self.obs)),
+            "episode_return": self.episode_return, "episode_length": self.episode_length,
+            "agent": self.agent.training_state(),
+            "buffer": {"pos": b.pos, "size": b.size, **{name: torch.from_numpy(getattr(b, name)[: b.size].copy())
+                                                         for name in ReplayBuffer.FIELDS}},
+            "rng": self.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "env": torch.frombuffer(bytearray(env), dtype=torch.uint8),
+        }
+
+    def load_state_dict(self, state: dict):
+        """Continue from ``state_dict()``; raises ValueError if it is not one of this format."""
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"checkpoint format {state.get('format')!r}, this man reads format {CHECKPOINT_FORMAT}")
+        self.agent.load_training_state(state["agent"])
+        b, saved = self.buffer, state["buffer"]
+        if saved["size"] > b.capacity:
+            raise ValueError(f"the checkpoint holds {saved['size']} transitions, the buffer only {b.capacity}")
+        for name in ReplayBuffer.FIELDS:
+            getattr(b, name)[: saved["size"]] = saved[name].numpy()
+        b.pos, b.size = saved["pos"], saved["size"]
+        self.rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+        self.env = pickle.loads(state["env"].numpy().tobytes())  # a checkpoint is trusted input
+        self.step, self.episode = state["step"], state["episode"]
+        self.obs = None if state["obs"] is None else state["obs"].numpy()
+        self.episode_return, self.episode_length = state["episode_return"], state["episode_length"]
 
 
 @dataclass

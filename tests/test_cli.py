@@ -103,6 +103,21 @@ BAD_TRAIN = {
     "maze option on another env": ["CartPole-v1", "--dims", "3"],
     "continuous actions": ["Pendulum-v1"],
     "no env": [],
+    "size abc": ["maze", "--size", "abc"],
+    "max steps 0": ["maze", "--max-steps", "0"],
+    "target update every negative": ["maze", "--target-update-every", "-1"],
+    "buffer size 0": ["maze", "--buffer-size", "0"],
+    "learning starts negative": ["maze", "--learning-starts", "-1"],
+    "eps decay steps malformed": ["maze", "--eps-decay-steps", "x"],
+    "loss unknown": ["maze", "--loss", "l1"],
+    "seed malformed": ["maze", "--seed", "1.5"],
+    "eval every negative": ["maze", "--eval-every", "-1"],
+    "eval episodes 0": ["maze", "--eval-episodes", "0"],
+    "threads 0": ["maze", "--threads", "0"],
+    "checkpoint every negative": ["maze", "--checkpoint-every", "-5"],
+    "preset unknown": ["maze", "--preset", "nature"],
+    "tau above 1": ["maze", "--tau", "2"],
+    "lr malformed": ["maze", "--lr", "fast"],
 }
 
 
@@ -155,3 +170,26 @@ def test_same_seed_gives_bitwise_identical_runs_on_cpu(tmp_path):
     assert metrics_a == metrics_b and metrics_a != metrics_c
     for part in ("online", "target"):
         assert all(torch.equal(model_a[part][k], model_b[part][k]) for k in model_a[part])
+
+
+def test_an_env_whose_observation_is_not_flat_is_refused(tmp_path, monkeypatch):
+    (tmp_path / "image_envs.py").write_text(textwrap.dedent("""
+        import gymnasium as gym
+        import numpy as np
+
+        class Image(gym.Env):
+            observation_space = gym.spaces.Box(0, 1, (4, 4), np.float32)
+            action_space = gym.spaces.Discrete(2)
+
+            def reset(self, *, seed=None, options=None):
+                return np.zeros((4, 4), np.float32), {}
+
+            def step(self, action):
+                return np.zeros((4, 4), np.float32), 0.0, True, False, {}
+
+        gym.register(id="Image-v0", entry_point=Image)
+    """))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    result = man_("train", "image_envs:Image-v0", "--out", tmp_path / "r", "--steps", 10)
+    assert result.exit_code == 2 and "flat Box" in result.stderr, result.output
+    assert not (tmp_path / "r").exists()

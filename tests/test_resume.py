@@ -1,0 +1,134 @@
+"""Runs that survive: checkpoint, resume, Ctrl-C, kill -9, divergence, bad --resume input."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+import cli
+
+runner = CliRunner()
+RUN = ["--dims", "3", "--learning-starts", "100", "--hidden", "16", "--eval-every", "1000",
+       "--eval-episodes", "5", "--checkpoint-every", "500", "--quiet"]
+
+
+def man_(*args):
+    return runner.invoke(cli.app, [str(a) for a in args])
+
+
+def same_run(a, b):
+    """The same metrics.csv, bit for bit, and the same final weights."""
+    assert (a / "metrics.csv").read_bytes() == (b / "metrics.csv").read_bytes()
+    wa, wb = (torch.load(d / "model.pt", weights_only=True) for d in (a, b))
+    assert all(torch.equal(wa[part][k], wb[part][k]) for part in wa for k in wa[part])
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "run"
+    assert man_("train", "maze", "--steps", 6000, *RUN, "--out", out).exit_code == 0
+    return out
+
+
+def start(out):
+    """``man train`` in its own process; returns once it has written its first checkpoint."""
+    process = subprocess.Popen([sys.executable, "-m", "cli", "train", "maze", "--steps", "6000", *RUN, "--out", str(out)],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (out / "checkpoint.pt").exists():
+        assert process.poll() is None and time.time() < deadline, process.communicate()
+        time.sleep(0.02)
+    assert process.poll() is None  # interrupted for real, not after the end
+    return process
+
+
+@pytest.mark.parametrize("how", ["SIGINT", "SIGKILL"])
+def test_interrupted_and_resumed_equals_uninterrupted(how, reference, tmp_path):
+    out = tmp_path / "run"
+    process = start(out)
+    process.send_signal(getattr(signal, how))
+    _, stderr = process.communicate(timeout=60)
+    if how == "SIGINT":
+        assert process.returncode == 130
+        assert f"man train --resume {out}" in stderr
+    else:
+        assert process.returncode == -signal.SIGKILL
+    assert not (out / "model.pt").exists()
+    result = man_("train", "--resume", out)
+    assert result.exit_code == 0, result.output
+    same_run(reference, out)
+
+
+def test_resume_lengthens_a_finished_run_and_refuses_other_options(reference, tmp_path):
+    short = tmp_path / "short"
+    assert man_("train", "maze", "--steps", 3000, *RUN, "--out", short).exit_code == 0
+    for args, words in [(["--lr", "0.1"], "--lr would change"), (["maze"], "ENV would change"),
+                        (["--steps", "100"], "only be lengthened")]:
+        result = man_("train", "--resume", short, *args)
+        assert result.exit_code == 2 and words in result.stderr, result.stderr
+    assert man_("train", "--resume", short, "--steps", 6000).exit_code == 0
+    assert (short / "metrics.csv").read_bytes() == (reference / "metrics.csv").read_bytes()
+
+
+def test_a_crash_while_writing_keeps_the_previous_checkpoint(reference, tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    for name in ("config.json", "checkpoint.pt", "metrics.csv", "eval.csv"):
+        (out / name).parent.mkdir(exist_ok=True)
+        (out / name).write_bytes((reference / name).read_bytes())
+    good = (out / "checkpoint.pt").read_bytes()
+
+    def dies_half_way(obj, path):
+        with open(path, "wb") as f:
+            f.write(b"half a checkpoint")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(cli.torch, "save", dies_half_way)
+    trainer = cli.man.Trainer(cli.envs.MazeEnv(3), cli.man.Config(steps=10, hidden=(16,)))
+    with pytest.raises(OSError):
+        cli.save_checkpoint(out, trainer)
+    assert (out / "checkpoint.pt").read_bytes() == good
+
+
+def test_divergence_stops_with_the_step_and_keeps_the_last_good_checkpoint(tmp_path):
+    out = tmp_path / "run"
+    result = man_("train", "maze", "--steps", 3000, "--lr", "1e30", "--learning-starts", "50",
+                  "--checkpoint-every", "50", "--hidden", "16", "--quiet", "--out", out)
+    assert result.exit_code == 1, result.output
+    assert "at step" in result.stderr and "Traceback" not in result.output
+    state = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert all(torch.isfinite(w).all() for w in state["agent"]["online"].values())
+
+
+BAD_RESUME = ["missing folder", "no checkpoint", "truncated", "corrupt", "other format", "other env"]
+
+
+@pytest.mark.parametrize("problem", BAD_RESUME)
+def test_bad_resume_is_one_line_exit_2_and_touches_nothing(problem, reference, tmp_path):
+    out = tmp_path / "run"
+    if problem != "missing folder":
+        out.mkdir()
+        for name in ("config.json", "metrics.csv", "eval.csv"):
+            (out / name).write_bytes((reference / name).read_bytes())
+    checkpoint = (reference / "checkpoint.pt").read_bytes()
+    if problem == "truncated":
+        (out / "checkpoint.pt").write_bytes(checkpoint[: len(checkpoint) // 2])
+    elif problem == "corrupt":
+        (out / "checkpoint.pt").write_bytes(os.urandom(4096))
+    elif problem == "other format":
+        state = torch.load(reference / "checkpoint.pt", weights_only=True)
+        torch.save({**state, "format": 99}, out / "checkpoint.pt")
+    elif problem == "other env":
+        other = tmp_path / "cartpole"
+        assert man_("train", "CartPole-v1", "--steps", 60, "--checkpoint-every", 50, "--hidden", 8,
+                    "--eval-episodes", 1, "--quiet", "--out", other).exit_code == 0
+        (out / "checkpoint.pt").write_bytes((other / "checkpoint.pt").read_bytes())
+    before = {p.name: p.read_bytes() for p in out.iterdir()} if out.exists() else None
+    result = man_("train", "--resume", out)
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output and len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert ({p.name: p.read_bytes() for p in out.iterdir()} if out.exists() else None) == before
