@@ -121,19 +121,14 @@ class SpeedColumn(ProgressColumn):
         return Text(f"{task.speed:,.0f} steps/s" if task.speed else "… steps/s", style="cyan")
 
 
-def rows_until(path: Path, step: int) -> list[list[str]]:
-    """The data rows of a run's CSV whose step is at most ``step``, as written."""
-    with open(path, newline="") as f:
-        return [row for row in list(csv.reader(f))[1:] if row and int(row[0]) <= step]
-
-
-def save_checkpoint(run_dir: Path, trainer: man.Trainer):
-    """checkpoint.pt, written to a temporary file and renamed: a crash in the middle of a write
-    leaves the previous checkpoint whole. Weights that are no longer finite are never saved."""
+def save_checkpoint(run_dir: Path, trainer: man.Trainer, monitor: "Monitor"):
+    """checkpoint.pt: the trainer's state and the metrics rows written so far, to a temporary
+    file and renamed, so that a crash in the middle of a write leaves the previous checkpoint
+    whole. Weights that are no longer finite are never saved."""
     if not all(torch.isfinite(p).all() for p in trainer.agent.q_online.parameters()):
         raise man.Diverged(f"the weights stopped being finite by step {trainer.step}")
     tmp = run_dir / "checkpoint.pt.tmp"
-    torch.save(trainer.state_dict(), tmp)
+    torch.save({**trainer.state_dict(), "metrics": monitor.metric_rows, "evals": monitor.eval_rows}, tmp)
     os.replace(tmp, run_dir / "checkpoint.pt")
 
 
@@ -157,35 +152,37 @@ def load_checkpoint(run_dir: Path) -> tuple[dict, dict]:
 
 class Monitor:
     """Receives the training loop's events: writes metrics.csv and eval.csv row by row, saves
-    checkpoints and keeps the live display up to date. On resume it keeps the rows up to the
-    checkpoint's step and drops any written after it."""
+    checkpoints and keeps the live display up to date. A resumed run starts from the rows its
+    checkpoint holds, so rows written after the checkpoint, whole or cut off, are dropped."""
 
-    def __init__(self, run_dir: Path, trainer: man.Trainer, progress: Progress | None, task, resume=False):
+    def __init__(self, run_dir: Path, trainer: man.Trainer, progress: Progress | None, task, rows=([], [])):
         self.run_dir, self.trainer, self.progress, self.task = run_dir, trainer, progress, task
-        kept_metrics = rows_until(run_dir / "metrics.csv", trainer.step) if resume else []
-        kept_evals = rows_until(run_dir / "eval.csv", trainer.step) if resume else []
-        self.episodes = [man.Episode(int(r[0]), int(r[1]), float(r[2]), int(r[3]), r[4] == "1") for r in kept_metrics]
-        self.evaluations = [man.Evaluation(int(r[0]), float(r[1]), float(r[2]), int(r[3])) for r in kept_evals]
+        self.metric_rows, self.eval_rows = [list(r) for r in rows[0]], [list(r) for r in rows[1]]
+        self.episodes = [man.Episode(*r[:4], bool(r[4])) for r in self.metric_rows]
+        self.evaluations = [man.Evaluation(*r) for r in self.eval_rows]
         self.metrics_file = open(run_dir / "metrics.csv", "w", newline="")
         self.eval_file = open(run_dir / "eval.csv", "w", newline="")
         self.metrics, self.evals = csv.writer(self.metrics_file), csv.writer(self.eval_file)
-        self.metrics.writerows([["step", "episode", "return", "length", "success"], *kept_metrics])
-        self.evals.writerows([["step", "mean_return", "success_rate", "episodes"], *kept_evals])
+        self.metrics.writerows([["step", "episode", "return", "length", "success"], *self.metric_rows])
+        self.evals.writerows([["step", "mean_return", "success_rate", "episodes"], *self.eval_rows])
         self.recent = deque(((e.return_, e.success) for e in self.episodes), maxlen=100)
 
     def __call__(self, event):
         if isinstance(event, man.Checkpoint):
             self.metrics_file.flush()
             self.eval_file.flush()
-            save_checkpoint(self.run_dir, self.trainer)
+            save_checkpoint(self.run_dir, self.trainer, self)
             return
         if isinstance(event, man.Episode):
-            self.metrics.writerow([event.step, event.episode, event.return_, event.length, int(event.success)])
+            row = [event.step, event.episode, event.return_, event.length, int(event.success)]
+            self.metrics.writerow(row)
+            self.metric_rows.append(row)
             self.episodes.append(event)
             self.recent.append((event.return_, event.success))
         else:
             self.evals.writerow(list(event))
             self.eval_file.flush()
+            self.eval_rows.append(list(event))
             self.evaluations.append(event)
         if self.progress is not None:
             self.progress.update(self.task, completed=self.trainer.step)
@@ -356,7 +353,7 @@ def train(
         TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), SpeedColumn(),
         TimeRemainingColumn(), console=console)
     task = progress.add_task(title, total=config.steps, completed=trainer.step) if progress else None
-    monitor = Monitor(run_dir, trainer, progress, task, resume=resume is not None)
+    monitor = Monitor(run_dir, trainer, progress, task, (state["metrics"], state["evals"]) if resume else ([], []))
     live = Live(Group(progress, monitor), console=console) if progress else contextlib.nullcontext()
     interrupted = []
     previous_handler = signal.signal(signal.SIGINT, lambda signum, frame: interrupted.append(signum))
@@ -368,7 +365,7 @@ def train(
             console.print()  # a live display that is not a terminal ends without a newline
         if final is None:  # Ctrl-C: the current step is done, save it
             monitor.close()
-            save_checkpoint(run_dir, trainer)
+            save_checkpoint(run_dir, trainer, monitor)
             typer.echo(f"interrupted at step {trainer.step:,}; checkpoint written. Resume with: man train --resume {run_dir}", err=True)
             raise typer.Exit(130)
     except man.Diverged as error:

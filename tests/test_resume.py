@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 import time
+import types
 
 import pytest
 import torch
@@ -58,6 +59,8 @@ def test_interrupted_and_resumed_equals_uninterrupted(how, reference, tmp_path):
         assert f"man train --resume {out}" in stderr
     else:
         assert process.returncode == -signal.SIGKILL
+        with open(out / "metrics.csv", "a") as f:
+            f.write("59")  # a row cut off in the middle by the kill
     assert not (out / "model.pt").exists()
     result = man_("train", "--resume", out)
     assert result.exit_code == 0, result.output
@@ -90,7 +93,7 @@ def test_a_crash_while_writing_keeps_the_previous_checkpoint(reference, tmp_path
     monkeypatch.setattr(cli.torch, "save", dies_half_way)
     trainer = cli.man.Trainer(cli.envs.MazeEnv(3), cli.man.Config(steps=10, hidden=(16,)))
     with pytest.raises(OSError):
-        cli.save_checkpoint(out, trainer)
+        cli.save_checkpoint(out, trainer, types.SimpleNamespace(metric_rows=[], eval_rows=[]))
     assert (out / "checkpoint.pt").read_bytes() == good
 
 
