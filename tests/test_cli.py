@@ -193,3 +193,10 @@ def test_an_env_whose_observation_is_not_flat_is_refused(tmp_path, monkeypatch):
     result = man_("train", "image_envs:Image-v0", "--out", tmp_path / "r", "--steps", 10)
     assert result.exit_code == 2 and "flat Box" in result.stderr, result.output
     assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("args", [["--episodes", "0"], ["--episodes", "x"], ["--device", "tpu"], ["--seed", "1.5"]])
+def test_bad_eval_options_are_one_line_and_exit_2(args, run_dir):
+    result = man_("eval", run_dir, *args)
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output and len(result.stderr.strip().splitlines()) == 1
