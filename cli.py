@@ -42,7 +42,7 @@ import envs
 import man
 
 MAZE, ALGORITHM, RUN = "Maze (--dims, --size, --max-steps)", "Algorithm", "Run"
-RUN_FILES = ("config.json", "metrics.csv", "eval.csv", "summary.json", "model.pt", "curve.png")
+RUN_FILES = ("config.json", "metrics.csv", "eval.csv", "summary.json", "model.pt", "curve.png", "checkpoint.pt")
 
 
 class OneLineErrors(TyperGroup):
@@ -342,7 +342,7 @@ def train(
     else:
         run_dir = run_folder(out, env, config.agent, force)
         run_dir.mkdir(parents=True, exist_ok=True)
-        for name in (*RUN_FILES, "checkpoint.pt"):  # --force: nothing of the old run may survive
+        for name in RUN_FILES:  # --force: nothing of the old run may survive beside the new one
             (run_dir / name).unlink(missing_ok=True)
     record = {"env": env, "env_id": env_id, "env_kwargs": env_kwargs, "preset": preset.value if resume is None else record["preset"],
               "threads": threads, **dataclasses.asdict(config), "versions": versions()}
@@ -375,6 +375,7 @@ def train(
         signal.signal(signal.SIGINT, previous_handler)
         monitor.close()
     wall_s = time.perf_counter() - start
+    save_checkpoint(run_dir, trainer, monitor)  # so that --resume --steps can go on from the end
 
     torch.save(trainer.agent.state_dict(), run_dir / "model.pt")
     summary = {"success_rate": final.success_rate, "mean_return": final.mean_return,
