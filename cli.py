@@ -132,26 +132,26 @@ def save_checkpoint(run_dir: Path, trainer: man.Trainer, monitor: "Monitor"):
     os.replace(tmp, run_dir / "checkpoint.pt")
 
 
-def read_run(run_dir: Path, file: str, purpose: str) -> tuple[dict, dict]:
-    """config.json and ``file`` (a torch file) of a run folder, or a usage error saying what
-    is missing or damaged."""
+def read_run(run_dir: Path, file: str, prefix: str = "") -> tuple[dict, dict]:
+    """config.json and ``file`` (a torch file) of a run folder, or a usage error (starting
+    with ``prefix``) saying what is missing or damaged."""
     if not run_dir.is_dir():
-        fail(f"{purpose}: {run_dir} is not a run folder")
+        fail(f"{prefix}{run_dir} is not a run folder")
     for name in ("config.json", file):
         if not (run_dir / name).is_file():
-            fail(f"{purpose}: {run_dir} has no {name}")
+            fail(f"{prefix}{run_dir} has no {name}")
     try:
         record = json.loads((run_dir / "config.json").read_text())
         state = torch.load(run_dir / file, map_location="cpu", weights_only=True)
     except Exception as error:  # truncated or corrupt: the same fix for the user
         reason = (str(error).splitlines() or [""])[0]
-        fail(f"{purpose}: {run_dir / file} cannot be read, it is damaged ({type(error).__name__}: {reason})")
+        fail(f"{prefix}{run_dir / file} cannot be read, it is damaged ({type(error).__name__}: {reason})")
     return record, state
 
 
 def load_checkpoint(run_dir: Path) -> tuple[dict, dict]:
     """config.json and checkpoint.pt of a run to resume, checked to be of this format."""
-    record, state = read_run(run_dir, "checkpoint.pt", f"--resume {run_dir}")
+    record, state = read_run(run_dir, "checkpoint.pt", "--resume: ")
     if not isinstance(state, dict) or state.get("format") != man.CHECKPOINT_FORMAT:
         fail(f"--resume {run_dir}: checkpoint format {state.get('format') if isinstance(state, dict) else '?'}"
              f", this man reads format {man.CHECKPOINT_FORMAT}")
@@ -415,7 +415,7 @@ def eval_run(
     device: str = typer.Option("cpu", help="cpu, cuda or auto."),
 ):
     """Rebuild a run's env and agent, load its weights and play greedy episodes."""
-    record, state = read_run(run_dir, "model.pt", "man eval")
+    record, state = read_run(run_dir, "model.pt")
     fields = {f.name for f in dataclasses.fields(man.Config)}
     settings = {name: record[name] for name in fields if name in record}
     settings["hidden"], settings["device"] = tuple(settings["hidden"]), device
