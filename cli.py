@@ -19,7 +19,6 @@ import importlib.util
 import json
 import math
 import os
-import pickle
 import platform
 import signal
 import sys
@@ -147,6 +146,12 @@ def read_run(run_dir: Path, file: str, prefix: str = "") -> tuple[dict, dict]:
         reason = (str(error).splitlines() or [""])[0]
         fail(f"{prefix}{run_dir / file} cannot be read, it is damaged ({type(error).__name__}: {reason})")
     return record, state
+
+
+def recorded_settings(record: dict) -> dict:
+    """The ``man.Config`` fields of a run's config.json."""
+    settings = {f.name: record[f.name] for f in dataclasses.fields(man.Config) if f.name in record}
+    return {**settings, "hidden": tuple(settings["hidden"])}
 
 
 def load_checkpoint(run_dir: Path) -> tuple[dict, dict]:
@@ -312,8 +317,7 @@ def train(
         if steps < record["steps"] and "steps" in given:
             fail(f"--steps {steps} is below the run's {record['steps']}: a resumed run can only be lengthened")
         env, env_id, env_kwargs, threads = record["env"], record["env_id"], record["env_kwargs"], record["threads"]
-        settings = {f.name: record[f.name] for f in dataclasses.fields(man.Config) if f.name in record}
-        settings["hidden"] = tuple(settings["hidden"])
+        settings = recorded_settings(record)
         settings["steps"] = steps if "steps" in given else record["steps"]
     else:
         if env is None:
@@ -334,11 +338,9 @@ def train(
     try:
         config = man.Config(**settings)
         trainer = man.Trainer(train_env, config, eval_env)
-        pickle.dumps(train_env)  # a checkpoint holds the env: find out now, not at Ctrl-C
+        trainer.state_dict()  # a checkpoint holds the env: find out now if it cannot, not at Ctrl-C
     except ValueError as error:
         fail(str(error))
-    except Exception as error:
-        fail(f"env {env_id!r} cannot be saved in a checkpoint ({error}); man train needs envs that pickle")
     if resume is not None:
         if state.get("env_id") != env_id:
             fail(f"--resume {resume}: the checkpoint comes from env {state.get('env_id')!r}, the run's config.json says {env_id!r}")
@@ -416,9 +418,7 @@ def eval_run(
 ):
     """Rebuild a run's env and agent, load its weights and play greedy episodes."""
     record, state = read_run(run_dir, "model.pt")
-    fields = {f.name for f in dataclasses.fields(man.Config)}
-    settings = {name: record[name] for name in fields if name in record}
-    settings["hidden"], settings["device"] = tuple(settings["hidden"]), device
+    settings = {**recorded_settings(record), "device": device}
     env = make_env(record["env_id"], record["env_kwargs"])
     try:
         config = man.Config(**settings)
