@@ -40,7 +40,7 @@ from typer.core import TyperGroup
 import envs
 import man
 
-MAZE, ALGORITHM, RUN = "Maze (--dims, --size, --max-steps)", "Algorithm", "Run"
+MAZE, ATARI, ALGORITHM, RUN = "Maze (--dims, --size, --max-steps)", "Atari (--game)", "Algorithm", "Run"
 RUN_FILES = ("config.json", "metrics.csv", "eval.csv", "summary.json", "model.pt", "curve.png", "checkpoint.pt")
 
 
@@ -101,13 +101,28 @@ def make_env(env_id: str, env_kwargs: dict):
         fail(f"cannot make env {env_id!r}: {error}")
 
 
-def env_spec(name: str, maze: dict, given: set[str]) -> tuple[str, dict]:
-    """The gymnasium id and kwargs of ``man train ENV``: a short name (``maze``) or any id."""
+# The env options of each short name, and the settings it trains with by default (options
+# given on the command line win). Any other gymnasium id takes the maze's defaults.
+ENV_OPTIONS = {"maze": ("dims", "size", "max_steps"), "stack": (), "atari": ("game",)}
+ENV_DEFAULTS = {"maze": man.Config, "stack": man.Config.stack, "atari": man.Config.atari}
+
+
+def env_spec(name: str, options: dict, given: set[str]) -> tuple[str, dict]:
+    """The gymnasium id and kwargs of ``man train ENV``: a short name (``maze``, ``stack``,
+    ``atari``) or any id. ``options``: the env options' values; ``given``: those typed."""
+    own = ENV_OPTIONS.get(name, ())
+    stray = sorted(given - set(own))
+    if stray:
+        owner = next((env for env, names in ENV_OPTIONS.items() if stray[0] in names), "?")
+        fail(f"--{stray[0].replace('_', '-')} only applies to the {owner}, not to {name!r}")
     if name in envs.ENVS:
-        return envs.ENVS[name], maze
-    if given:
-        fail(f"--{sorted(given)[0].replace('_', '-')} only applies to the maze, not to {name!r}")
+        return envs.ENVS[name], {key: options[key] for key in own}
     return name, {}
+
+
+def metric_names(env) -> tuple[str, ...]:
+    """The names of an env's ``info["episode_metrics"]`` (declared in its metadata)."""
+    return tuple(env.metadata.get("episode_metrics", ()))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -166,18 +181,22 @@ def load_checkpoint(run_dir: Path) -> tuple[dict, dict]:
 class Monitor:
     """Receives the training loop's events: writes metrics.csv and eval.csv row by row, saves
     checkpoints and keeps the live display up to date. A resumed run starts from the rows its
-    checkpoint holds, so rows written after the checkpoint, whole or cut off, are dropped."""
+    checkpoint holds, so rows written after the checkpoint, whole or cut off, are dropped.
+    ``names``: the env's episode metrics, a column each (blank where an episode has none)."""
 
-    def __init__(self, run_dir: Path, trainer: man.Trainer, progress: Progress | None, task, rows=([], [])):
-        self.run_dir, self.trainer, self.progress, self.task = run_dir, trainer, progress, task
+    def __init__(self, run_dir: Path, trainer: man.Trainer, progress: Progress | None, task,
+                 names: tuple[str, ...] = (), rows=([], [])):
+        self.run_dir, self.trainer, self.progress, self.task, self.names = run_dir, trainer, progress, task, names
+        self.means = tuple(f"mean_{name}" for name in names)
         self.metric_rows, self.eval_rows = [list(r) for r in rows[0]], [list(r) for r in rows[1]]
-        self.episodes = [man.Episode(*r[:4], bool(r[4])) for r in self.metric_rows]
-        self.evaluations = [man.Evaluation(*r) for r in self.eval_rows]
+        self.episodes = [man.Episode(*r[:4], bool(r[4]), {n: v for n, v in zip(names, r[5:]) if v != ""})
+                         for r in self.metric_rows]
+        self.evaluations = [man.Evaluation(*r[:4], dict(zip(self.means, r[4:]))) for r in self.eval_rows]
         self.metrics_file = open(run_dir / "metrics.csv", "w", newline="")
         self.eval_file = open(run_dir / "eval.csv", "w", newline="")
         self.metrics, self.evals = csv.writer(self.metrics_file), csv.writer(self.eval_file)
-        self.metrics.writerows([["step", "episode", "return", "length", "success"], *self.metric_rows])
-        self.evals.writerows([["step", "mean_return", "success_rate", "episodes"], *self.eval_rows])
+        self.metrics.writerows([["step", "episode", "return", "length", "success", *names], *self.metric_rows])
+        self.evals.writerows([["step", "mean_return", "success_rate", "episodes", *self.means], *self.eval_rows])
         self.recent = deque(((e.return_, e.success) for e in self.episodes), maxlen=100)
 
     def __call__(self, event):
@@ -187,15 +206,17 @@ class Monitor:
             save_checkpoint(self.run_dir, self.trainer, self)
             return
         if isinstance(event, man.Episode):
-            row = [event.step, event.episode, event.return_, event.length, int(event.success)]
+            row = [event.step, event.episode, event.return_, event.length, int(event.success),
+                   *(event.metrics.get(name, "") for name in self.names)]
             self.metrics.writerow(row)
             self.metric_rows.append(row)
             self.episodes.append(event)
             self.recent.append((event.return_, event.success))
         else:
-            self.evals.writerow(list(event))
+            row = [*event[:4], *(event.metrics.get(mean, "") for mean in self.means)]
+            self.evals.writerow(row)
             self.eval_file.flush()
-            self.eval_rows.append(list(event))
+            self.eval_rows.append(row)
             self.evaluations.append(event)
         if self.progress is not None:
             self.progress.update(self.task, completed=self.trainer.step)
@@ -209,11 +230,16 @@ class Monitor:
         if not math.isnan(self.trainer.last_loss):
             line += f" · loss {self.trainer.last_loss:.3f}"
         if n:
-            line += (f" · return {sum(r for r, _ in self.recent) / n:.1f}"
-                     f" · success {sum(s for _, s in self.recent) / n:.0%}")
+            line += f" · return {sum(r for r, _ in self.recent) / n:.1f}"
+            if not self.names:
+                line += f" · success {sum(s for _, s in self.recent) / n:.0%}"
         if self.evaluations:
             last = self.evaluations[-1]
-            line += f" · greedy {last.success_rate:.0%} / {last.mean_return:.1f}"
+            if self.names:
+                line += f" · eval return {last.mean_return:.1f}" + "".join(
+                    f", {name} {last.metrics[mean]:.2f}" for name, mean in zip(self.names, self.means) if mean in last.metrics)
+            else:
+                line += f" · greedy {last.success_rate:.0%} / {last.mean_return:.1f}"
         return line
 
     def close(self):
@@ -242,27 +268,46 @@ def versions() -> dict:
             "gymnasium": gym.__version__, "man": man.__version__}
 
 
-def plot(run_dir: Path, episodes: list[man.Episode], evaluations: list[man.Evaluation], title: str):
-    """curve.png: training return (mean of 100 episodes) and greedy evaluations against steps."""
+def plot(run_dir: Path, episodes: list[man.Episode], evaluations: list[man.Evaluation], title: str,
+         names: tuple[str, ...] = ()):
+    """curve.png: training return (mean of 100 episodes) and evaluations against steps; then the
+    evaluations' success rate, or the mean of each episode metric where the env has them."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
+    panels = [(f"mean_{name}", name.replace("_", " ")) for name in names] or [("success_rate", "greedy success")]
+    fig, axes = plt.subplots(1, 1 + len(panels), figsize=(5.5 * (1 + len(panels)), 4))
+    left = axes[0]
     if episodes:
         returns = [e.return_ for e in episodes]
         window = [sum(returns[max(0, i - 99): i + 1]) / len(returns[max(0, i - 99): i + 1]) for i in range(len(returns))]
         left.plot([e.step for e in episodes], window, label="training (ε-greedy), mean of 100 episodes")
-    left.plot([e.step for e in evaluations], [e.mean_return for e in evaluations], "o-", label="greedy evaluation")
+    left.plot([e.step for e in evaluations], [e.mean_return for e in evaluations], "o-", label="evaluation")
     left.set(xlabel="environment steps", ylabel="episode return", title="Return")
     left.legend()
-    right.plot([e.step for e in evaluations], [e.success_rate for e in evaluations], "o-", color="tab:green")
-    right.set(xlabel="environment steps", ylabel="success rate", title="Greedy success", ylim=(-0.02, 1.02))
+    for axis, (key, label) in zip(axes[1:], panels):
+        values = [e.success_rate if key == "success_rate" else e.metrics.get(key, math.nan) for e in evaluations]
+        axis.plot([e.step for e in evaluations], values, "o-", color="tab:green")
+        axis.set(xlabel="environment steps", ylabel=label, title=f"Evaluation: {label}")
+        if key == "success_rate":
+            axis.set_ylim(-0.02, 1.02)
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(run_dir / "curve.png", dpi=110)
     plt.close(fig)
+
+
+def evaluation_rows(evaluation: man.Evaluation, epsilon: float) -> dict:
+    """The summary table's lines of an evaluation: success or the env's metrics, and the return."""
+    rows = {} if evaluation.metrics else {"greedy success": f"{evaluation.success_rate:.0%} of {evaluation.episodes} episodes"}
+    rows["greedy mean return" if epsilon == 0 else f"mean return (ε = {epsilon:g})"] = f"{evaluation.mean_return:.2f}"
+    for key, value in evaluation.metrics.items():
+        rows[key.replace("_", " ")] = f"{value:.1%}" if key == "mean_normalized_score" else f"{value:.2f}"
+    if evaluation.metrics:
+        rows["episodes"] = f"{evaluation.episodes} evaluation episodes"
+    return rows
 
 
 def summary_table(title: str, rows: dict) -> Table:
@@ -277,14 +322,16 @@ def summary_table(title: str, rows: dict) -> Table:
 @app.command()
 def train(
     ctx: typer.Context,
-    env: str = typer.Argument(None, help="maze, or any gymnasium id; 'module:Env-v0' imports module first. Not with --resume."),
+    env: str = typer.Argument(None, help="maze, stack, atari, or any gymnasium id; 'module:Env-v0' imports module first. Not with --resume."),
     dims: int = typer.Option(2, min=1, help="Maze dimensions N (3^N joint actions).", rich_help_panel=MAZE),
     size: int = typer.Option(20, min=2, help="Cells per maze axis.", rich_help_panel=MAZE),
     max_steps: int = typer.Option(40, min=1, help="Maze episode length (truncation).", rich_help_panel=MAZE),
+    game: str = typer.Option("Boxing", help="Atari game: one of Table I's 12, or any ALE game.", rich_help_panel=ATARI),
     agent: Agents = typer.Option(man.Config.agent, help="Agent: MAN, or the flat DQN / Double DQN baselines.", rich_help_panel=ALGORITHM),
     target: Targets = typer.Option(man.Config.target, help="Reading of the MAN target (README: 'The target').", rich_help_panel=ALGORITHM),
-    preset: Presets = typer.Option("default", help="'paper': the paper's 256-512-256 nets, MSE and 10k burn-in; options given beside it win.", rich_help_panel=ALGORITHM),
-    hidden: str = typer.Option(",".join(map(str, man.Config.hidden)), help="Hidden widths of each Q-network, comma-separated.", rich_help_panel=ALGORITHM),
+    preset: Presets = typer.Option("default", help="Maze only. 'paper': the paper's 256-512-256 nets, MSE and 10k burn-in; options given beside it win.", rich_help_panel=ALGORITHM),
+    hidden: str = typer.Option(",".join(map(str, man.Config.hidden)), help="Hidden widths of each Q-network's head, comma-separated.", rich_help_panel=ALGORITHM),
+    shared_torso: bool = typer.Option(man.Config.shared_torso, "--shared-torso", help="Atari: one CNN torso for all sub-action heads.", rich_help_panel=ALGORITHM),
     lr: float = typer.Option(man.Config.lr, help="Adam learning rate.", rich_help_panel=ALGORITHM),
     gamma: float = typer.Option(man.Config.gamma, help="Discount γ.", rich_help_panel=ALGORITHM),
     tau: float = typer.Option(man.Config.tau, help="Soft target update τ.", rich_help_panel=ALGORITHM),
@@ -292,12 +339,14 @@ def train(
     batch_size: int = typer.Option(man.Config.batch_size, min=1, help="Minibatch size.", rich_help_panel=ALGORITHM),
     buffer_size: int = typer.Option(man.Config.buffer_size, min=1, help="Replay capacity.", rich_help_panel=ALGORITHM),
     learning_starts: int = typer.Option(man.Config.learning_starts, min=0, help="Steps before the first update.", rich_help_panel=ALGORITHM),
+    train_every: int = typer.Option(man.Config.train_every, min=1, help="Environment steps per gradient update.", rich_help_panel=ALGORITHM),
     eps_decay_steps: int = typer.Option(man.Config.eps_decay_steps, min=0, help="Steps of the linear ε decay 1 → 0.1.", rich_help_panel=ALGORITHM),
     loss: Losses = typer.Option(man.Config.loss, help="TD loss (the paper: mse).", rich_help_panel=ALGORITHM),
     steps: int = typer.Option(man.Config.steps, min=1, help="Environment steps.", rich_help_panel=RUN),
     seed: int = typer.Option(man.Config.seed, help="Seed of weights, exploration, replay and env.", rich_help_panel=RUN),
     eval_every: int = typer.Option(man.Config.eval_every, min=0, help="Greedy evaluation every that many steps (0: at the end only).", rich_help_panel=RUN),
-    eval_episodes: int = typer.Option(man.Config.eval_episodes, min=1, help="Episodes per greedy evaluation.", rich_help_panel=RUN),
+    eval_episodes: int = typer.Option(man.Config.eval_episodes, min=1, help="Episodes per evaluation.", rich_help_panel=RUN),
+    eval_epsilon: float = typer.Option(man.Config.eval_epsilon, min=0.0, max=1.0, help="ε of the evaluation episodes (0: greedy).", rich_help_panel=RUN),
     device: str = typer.Option(man.Config.device, help="auto, cpu or cuda.", rich_help_panel=RUN),
     threads: int = typer.Option(1, min=1, help="torch CPU threads (1 is fastest for these small nets).", rich_help_panel=RUN),
     checkpoint_every: int = typer.Option(10_000, min=0, help="Write checkpoint.pt every that many steps (0: only on Ctrl-C).", rich_help_panel=RUN),
@@ -306,7 +355,11 @@ def train(
     force: bool = typer.Option(False, "--force", help="Overwrite the run in --out.", rich_help_panel=RUN),
     quiet: bool = typer.Option(False, "--quiet", help="Print only the summary.", rich_help_panel=RUN),
 ):
-    """Train an agent on an env; writes a run folder (README: 'The run folder')."""
+    """Train an agent on an env; writes a run folder (README: 'The run folder').
+
+    The defaults shown are the maze's; stack and atari train with the paper's settings for them
+    unless an option is given (README: 'Environments').
+    """
     given = {name for name in ctx.params if ctx.get_parameter_source(name).name != "DEFAULT"}
     if resume is not None:
         record, state = load_checkpoint(resume)
@@ -322,17 +375,23 @@ def train(
     else:
         if env is None:
             fail("give an ENV to train on, or --resume RUN_DIR")
-        env_id, env_kwargs = env_spec(env, {"dims": dims, "size": size, "max_steps": max_steps},
-                                      given & {"dims", "size", "max_steps"})
-        settings = dict(agent=agent.value, target=target.value, hidden=parse_hidden(hidden), lr=lr,
-                        gamma=gamma, tau=tau, target_update_every=target_update_every,
-                        batch_size=batch_size, buffer_size=buffer_size, learning_starts=learning_starts,
+        env_options = {"dims": dims, "size": size, "max_steps": max_steps, "game": game}
+        env_id, env_kwargs = env_spec(env, env_options, given & set(env_options))
+        settings = dict(agent=agent.value, target=target.value, hidden=parse_hidden(hidden),
+                        shared_torso=shared_torso, lr=lr, gamma=gamma, tau=tau,
+                        target_update_every=target_update_every, batch_size=batch_size,
+                        buffer_size=buffer_size, learning_starts=learning_starts, train_every=train_every,
                         eps_decay_steps=eps_decay_steps, loss=loss.value, steps=steps, seed=seed,
-                        eval_every=eval_every, eval_episodes=eval_episodes, device=device,
-                        checkpoint_every=checkpoint_every)
-        if preset.value == "paper":
-            paper = dataclasses.asdict(man.Config.paper())
-            settings.update({name: paper[name] for name in settings if name not in given})
+                        eval_every=eval_every, eval_episodes=eval_episodes, eval_epsilon=eval_epsilon,
+                        device=device, checkpoint_every=checkpoint_every)
+        if preset.value == "paper" and env != "maze":
+            fail(f"--preset paper is the maze's; {env!r} trains with its own defaults (README: 'Environments')")
+        defaults = man.Config.paper() if preset.value == "paper" else ENV_DEFAULTS.get(env, man.Config)()
+        defaults = dataclasses.asdict(defaults)
+        # the CLI checkpoints every 10k steps unless told otherwise, or unless the env's defaults
+        # ask for less often (Atari: its replay memory makes a checkpoint gigabytes)
+        settings.update({name: defaults[name] for name in settings
+                         if name not in given and (name != "checkpoint_every" or defaults[name])})
     torch.set_num_threads(threads)
     train_env, eval_env = make_env(env_id, env_kwargs), make_env(env_id, env_kwargs)
     try:
@@ -358,12 +417,14 @@ def train(
               "threads": threads, **dataclasses.asdict(config), "versions": versions()}
     (run_dir / "config.json").write_text(json.dumps(record, indent=2) + "\n")
 
-    title = f"{config.agent.upper()} on {env}" + (f" {env_kwargs['dims']}-D" if env in envs.ENVS else "")
+    title = f"{config.agent.upper()} on {env}" + (f" {env_kwargs['dims']}-D" if "dims" in env_kwargs else "") + (
+        f" {env_kwargs['game']}" if "game" in env_kwargs else "")
+    names = metric_names(train_env)
     progress = None if quiet else Progress(
         TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), SpeedColumn(),
         TimeRemainingColumn(), console=console)
     task = progress.add_task(title, total=config.steps, completed=trainer.step) if progress else None
-    monitor = Monitor(run_dir, trainer, progress, task, (state["metrics"], state["evals"]) if resume else ([], []))
+    monitor = Monitor(run_dir, trainer, progress, task, names, (state["metrics"], state["evals"]) if resume else ([], []))
     live = Live(Group(progress, monitor), console=console) if progress else contextlib.nullcontext()
     interrupted = []
     previous_handler = signal.signal(signal.SIGINT, lambda signum, frame: interrupted.append(signum))
@@ -391,12 +452,11 @@ def train(
     summary = {"success_rate": final.success_rate, "mean_return": final.mean_return,
                "eval_episodes": final.episodes, "steps": trainer.step, "episodes": trainer.episode,
                "wall_s": round(wall_s, 2), "steps_per_s": round((trainer.step - start_step) / wall_s, 1),
-               "device": str(trainer.agent.device)}
+               "device": str(trainer.agent.device), **final.metrics}
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    plot(run_dir, monitor.episodes, monitor.evaluations, title)
+    plot(run_dir, monitor.episodes, monitor.evaluations, title, names)
     console.print(summary_table(f"{title}: summary", {
-        "greedy success": f"{final.success_rate:.0%} of {final.episodes} episodes",
-        "greedy mean return": f"{final.mean_return:.2f}",
+        **evaluation_rows(final, config.eval_epsilon),
         "steps": f"{trainer.step:,} ({trainer.episode:,} episodes)",
         "wall time": f"{wall_s:.1f} s",
         "steps/s": f"{(trainer.step - start_step) / wall_s:,.0f}",
@@ -412,14 +472,19 @@ def train(
 @app.command("eval")
 def eval_run(
     run_dir: Path = typer.Argument(..., help="A run folder written by 'man train'."),
-    episodes: int = typer.Option(None, min=1, help="Greedy episodes (default: the run's --eval-episodes)."),
+    episodes: int = typer.Option(None, min=1, help="Episodes (default: the run's --eval-episodes)."),
     seed: int = typer.Option(None, help="Seed of episode 0 (default: the run's evaluation seed, which repeats its final evaluation)."),
     device: str = typer.Option("cpu", help="cpu, cuda or auto."),
+    save_images: bool = typer.Option(False, "--save-images", help="Write the last frame of each episode to RUN_DIR/images/ (envs that render rgb_array)."),
 ):
-    """Rebuild a run's env and agent, load its weights and play greedy episodes."""
+    """Rebuild a run's env and agent, load its weights and play evaluation episodes."""
     record, state = read_run(run_dir, "model.pt")
     settings = {**recorded_settings(record), "device": device}
     env = make_env(record["env_id"], record["env_kwargs"])
+    if save_images:
+        if "rgb_array" not in env.metadata.get("render_modes", ()):
+            fail(f"--save-images: {record['env']} does not render images")
+        env = make_env(record["env_id"], {**record["env_kwargs"], "render_mode": "rgb_array"})
     try:
         config = man.Config(**settings)
         config.validate()
@@ -427,12 +492,22 @@ def eval_run(
         agent.load_state_dict(state)
     except (ValueError, KeyError, RuntimeError) as error:
         fail(f"the run in {run_dir} does not fit this version of man: {error}")
+    images = run_dir / "images"
+    if save_images:
+        images.mkdir(exist_ok=True)
+
+    def save_image(i, env):
+        import matplotlib.image
+
+        matplotlib.image.imsave(images / f"episode-{i:03d}.png", env.render())
+
     episodes = episodes or config.eval_episodes
-    mean_return, success_rate = man.evaluate(agent, env, episodes, config.eval_seed if seed is None else seed)
-    console.print(summary_table(f"{config.agent.upper()} on {record['env']}: greedy evaluation", {
-        "run folder": str(run_dir),
-        "greedy success": f"{success_rate:.0%} of {episodes} episodes",
-        "greedy mean return": f"{mean_return:.2f}",
+    evaluation = man.evaluate(agent, env, episodes, config.eval_seed if seed is None else seed,
+                              config.eval_epsilon, episode_end=save_image if save_images else None)
+    how = "greedy evaluation" if config.eval_epsilon == 0 else "evaluation"
+    console.print(summary_table(f"{config.agent.upper()} on {record['env']}: {how}", {
+        "run folder": str(run_dir), **evaluation_rows(evaluation, config.eval_epsilon),
+        **({"images": f"{episodes} PNG in {images}"} if save_images else {}),
     }))
 
 

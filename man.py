@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from torch import nn
 
 __version__ = "0.1.0"
-CHECKPOINT_FORMAT = 1  # bump when Trainer.state_dict changes shape
+CHECKPOINT_FORMAT = 2  # bump when Trainer.state_dict changes shape
 
 AGENTS = ("man", "dqn", "ddqn")
 TARGETS = ("paper", "code", "chain")
@@ -69,6 +69,17 @@ def split_index(index, nvec):
         digits.append(index % K)
         index = index // K
     return np.stack(digits[::-1], axis=-1)
+
+
+def joint_mask(masks):
+    """Valid joint actions from per-sub-action masks: ``a`` is valid when every ``a^k`` is.
+
+    ``masks``: n tensors (B, K^k) bool. Returns (B, prod K^k) bool, in :func:`flat_index` order.
+    """
+    joint = masks[0]
+    for mask_k in masks[1:]:
+        joint = (joint[:, :, None] & mask_k[:, None, :]).flatten(1)  # (B, K^1...K^k)
+    return joint
 
 
 # ---------------------------------------------------------------------------------------------
@@ -242,26 +253,71 @@ class TabularQ(TabularMAQ):
 # ---------------------------------------------------------------------------------------------
 
 
-class QNetworks(nn.Module):
-    """``Q^1, ..., Q^n``: n MLPs (ReLU), network k over the enriched state ``u^k`` with ``K^k``
-    outputs. DQN and Double DQN use it with n = 1 and ``K^1 = prod(K^k)``.
+class NatureCNN(nn.Module):
+    """The convolutional torso of the Nature DQN (Mnih et al. 2015): 32 filters 8×8 stride 4,
+    64 4×4 stride 2, 64 3×3 stride 1, ReLU, on uint8 frames scaled to [0, 1].
+    (B, C, 84, 84) uint8 -> (copies, B, 3136).
 
-    Why the weights are stacked: on a CPU, small matmuls cost little next to the fixed cost
-    of each torch call, so n separate MLPs are n times slower than they need be. Each layer
-    holds the weights of all n networks as one (n, in, out) tensor and evaluates them with one
-    batched matmul. The math is exactly that of n separate ``nn.Linear`` stacks: every input
-    ``u^k`` is zero-padded to one common width (``obs_dim + K^1 + ... + K^{n-1}``), network k's
-    weights for the padding are zero and, fed only zeros, get zero gradients; outputs past
-    ``K^k`` are padding too and read as -inf. Each network starts as PyTorch's default
+    ``copies`` independent torsos (one per sub-action, as the paper's Atari networks, §V-C) run
+    as one grouped convolution per layer, for the reason :class:`QNetworks` stacks its weights:
+    group g sees all C frames with filters of its own, which is exactly a separate CNN (tested);
+    PyTorch's default initialisation of a grouped convolution is that of each group alone.
+    """
+
+    def __init__(self, frames_shape, copies=1):
+        super().__init__()
+        channels = frames_shape[0]
+        self.copies = copies
+        self.convs = nn.ModuleList([
+            nn.Conv2d(channels * copies, 32 * copies, 8, stride=4, groups=copies),
+            nn.Conv2d(32 * copies, 64 * copies, 4, stride=2, groups=copies),
+            nn.Conv2d(64 * copies, 64 * copies, 3, stride=1, groups=copies),
+        ])
+        with torch.no_grad():
+            self.features = self(torch.zeros((1, *frames_shape), dtype=torch.uint8)).shape[-1]
+
+    def forward(self, frames):
+        x = frames.float() / 255.0  # (B, C, H, W) in [0, 1]
+        if self.copies > 1:
+            x = x.repeat(1, self.copies, 1, 1)  # (B, copies C, H, W): every group sees all C frames
+        for conv in self.convs:
+            x = torch.relu(conv(x))
+        return x.reshape(x.shape[0], self.copies, -1).transpose(0, 1)  # (copies, B, 64·7·7)
+
+
+class QNetworks(nn.Module):
+    """``Q^1, ..., Q^n``: network k maps the enriched state ``u^k`` to ``K^k`` values. DQN and
+    Double DQN use it with n = 1 and ``K^1 = prod(K^k)``.
+
+    A network is a torso ``φ^k`` and an MLP head (ReLU): ``Q^k(u^k) = head^k(φ^k(s), a^{1:k-1})``.
+    For a flat observation the torso is the identity (the maze, the stacking task); for a
+    (C, H, W) stack of frames it is the Nature CNN (:class:`NatureCNN`), one per sub-action as
+    in the paper, or one shared by all heads with ``shared_torso=True`` (the shared feature
+    module of the paper's conclusion; same loss, fewer parameters).
+
+    Why the head weights are stacked: on a CPU, small matmuls cost little next to the fixed
+    cost of each torch call, so n separate MLPs are n times slower than they need be. Each
+    layer holds the weights of all n heads as one (n, in, out) tensor and evaluates them with
+    one batched matmul. The math is exactly that of n separate ``nn.Linear`` stacks: every
+    input ``u^k`` is zero-padded to one common width (``F + K^1 + ... + K^{n-1}``, F features),
+    head k's weights for the padding are zero and, fed only zeros, get zero gradients; outputs
+    past ``K^k`` are padding too and read as -inf. Each head starts as PyTorch's default
     ``nn.Linear`` initialisation for its own true width. (6-D maze, 128-128, this 2-core CPU:
     one update went from 9.9 ms with six ``nn.Sequential`` to about 3.5 ms.)
     """
 
-    def __init__(self, obs_dim, nvec, hidden):
+    def __init__(self, obs_dim, nvec, hidden, shared_torso=False):
         super().__init__()
-        self.obs_dim, self.nvec, self.n = obs_dim, tuple(nvec), len(nvec)
-        self.offsets = [obs_dim + sum(self.nvec[:k]) for k in range(self.n)]  # code of a^k starts here
-        self.width = self.offsets[-1]  # s and the one-hot codes of a^1..a^{n-1}
+        # obs_dim: the length of a flat observation, or the (C, H, W) shape of frames
+        obs_shape = (int(obs_dim),) if np.ndim(obs_dim) == 0 else tuple(int(d) for d in obs_dim)
+        self.obs_shape, self.nvec, self.n = obs_shape, tuple(nvec), len(nvec)
+        if len(obs_shape) == 1:
+            self.torso, self.features = None, obs_shape[0]  # φ(s) = s
+        else:
+            self.torso = NatureCNN(obs_shape, copies=1 if shared_torso else self.n)
+            self.features = self.torso.features
+        self.offsets = [self.features + sum(self.nvec[:k]) for k in range(self.n)]  # code of a^k starts here
+        self.width = self.offsets[-1]  # φ(s) and the one-hot codes of a^1..a^{n-1}
         widths = [self.width, *hidden, max(self.nvec)]
         self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
         for layer, (w_in, w_out) in enumerate(zip(widths[:-1], widths[1:])):
@@ -274,26 +330,33 @@ class QNetworks(nn.Module):
                 bias[k, 0, :true_out] = linear.bias.detach()
             self.weights.append(nn.Parameter(weight))
             self.biases.append(nn.Parameter(bias))
-        level_mask = torch.zeros(self.n, self.width)  # row k: the columns that u^k fills
+        code_mask = torch.zeros(self.n, self.width - self.features)  # row k: the codes that u^k holds
         valid = torch.zeros(self.n, max(self.nvec), dtype=torch.bool)  # row k: the K^k outputs
         for k in range(self.n):
-            level_mask[k, : self.offsets[k]] = 1.0
+            code_mask[k, : self.offsets[k] - self.features] = 1.0
             valid[k, : self.nvec[k]] = True
-        self.register_buffer("code_offsets", torch.tensor(self.offsets[:-1]), persistent=False)
-        self.register_buffer("level_mask", level_mask)
+        self.register_buffer("code_offsets", torch.tensor(self.offsets[:-1]) - self.features, persistent=False)
+        self.register_buffer("code_mask", code_mask)
         self.register_buffer("valid", valid)
 
+    def encode(self, s):
+        """``φ^k(s)`` for every k: (B, *obs_shape) -> (n, B, F). A view, not n copies, where the
+        torso is shared or the identity."""
+        phi = s.float()[None] if self.torso is None else self.torso(s)  # (1 or n, B, F)
+        return phi.expand(self.n, -1, -1)
+
     def enrich(self, s, a):
-        """``u^k = (s, a^1, ..., a^{k-1})`` for every k (Definition 2 (4)): (n, B, width).
+        """``u^k = (φ^k(s), a^1, ..., a^{k-1})`` for every k (Definition 2 (4)): (n, B, width).
 
         The earlier sub-actions enter as one-hot codes, not as raw integers: the authors' code
         feeds them as -1/0/1 in training but as 0/1/2 when acting, so its nets see two
-        different inputs for one enriched state. ``s``: (B, d) float; ``a``: (B, n) long.
+        different inputs for one enriched state. ``s``: (B, *obs_shape); ``a``: (B, n) long.
         """
-        x = torch.zeros((s.shape[0], self.width), dtype=s.dtype, device=s.device)
-        x[:, : self.obs_dim] = s
-        x.scatter_(1, a[:, :-1] + self.code_offsets, 1.0)  # (B, width): s and codes of a^{1:n-1}
-        return x[None] * self.level_mask[:, None, :]  # (n, B, width): u^k keeps a^{1:k-1} only
+        phi = self.encode(s)  # (n, B, F)
+        codes = torch.zeros((s.shape[0], self.width - self.features), dtype=phi.dtype, device=phi.device)
+        codes.scatter_(1, a[:, :-1] + self.code_offsets, 1.0)  # (B, codes): a^{1:n-1}
+        codes = codes[None] * self.code_mask[:, None, :]  # (n, B, codes): u^k keeps a^{1:k-1} only
+        return torch.cat([phi, codes], dim=-1)
 
     def forward(self, u):
         """``Q^k(u^k, ·)`` for every k at once: (n, B, width) -> (n, B, max K), -inf past K^k."""
@@ -305,7 +368,7 @@ class QNetworks(nn.Module):
         return h.masked_fill(~self.valid[:, None, :], -math.inf)
 
     def level(self, k, u_k):
-        """``Q^{k+1}(u^{k+1}, ·)`` of one network: (B, width) -> (B, K^{k+1})."""
+        """``Q^{k+1}(u^{k+1}, ·)`` of one head: (B, width) -> (B, K^{k+1})."""
         h = u_k
         for layer, (weight, bias) in enumerate(zip(self.weights, self.biases)):
             h = torch.addmm(bias[k], h, weight[k])  # (B, out)
@@ -315,13 +378,23 @@ class QNetworks(nn.Module):
 
 
 class Batch(NamedTuple):
-    """A minibatch of transitions ``(s, a, r, s', D)`` (Algorithm 1, line "Store")."""
+    """A minibatch of transitions ``(s, a, r, s', D)`` (Algorithm 1, line "Store"), and the
+    action masks of s and s' where the env has them (``info["action_mask"]``)."""
 
-    s: np.ndarray  # (B, d) float32
+    s: np.ndarray  # (B, *obs_shape): float32, or uint8 frames
     a: np.ndarray  # (B, n) int64: the sub-actions a^1..a^n
     r: np.ndarray  # (B,) float32
-    s_next: np.ndarray  # (B, d) float32
+    s_next: np.ndarray  # (B, *obs_shape)
     terminated: np.ndarray  # (B,) float32: 1 where s' is terminal (not merely truncated)
+    mask: np.ndarray | None = None  # (B, K^1 + ... + K^n) bool: the valid sub-actions at s
+    mask_next: np.ndarray | None = None  # the same at s'
+
+
+def env_mask(info) -> np.ndarray | None:
+    """``info["action_mask"]`` (one int8 array per sub-action, the format of
+    ``MultiDiscrete.sample(mask=...)``) as one bool vector (K^1 + ... + K^n), or None."""
+    mask = info.get("action_mask")
+    return None if mask is None else np.concatenate(mask).astype(bool)
 
 
 class Agent:
@@ -333,11 +406,15 @@ class Agent:
       mixed-radix index); target :func:`dqn_target` / :func:`ddqn_target`.
 
     MAN with one sub-action is Double DQN exactly (tested). ``act(obs, explore)`` is ε-greedy
-    per sub-action with ``self.epsilon``, which the training loop schedules.
+    per sub-action with ``self.epsilon``, which the training loop schedules. ``obs_dim`` is the
+    length of a flat observation, or the (C, H, W) shape of a stack of frames (Nature CNN
+    torsos, see :class:`QNetworks`). Where the env gives action masks, acting and every greedy
+    max of the targets run over the valid actions only.
     """
 
     def __init__(self, obs_dim, nvec, agent="man", target="paper", hidden=(128, 128), lr=1e-3,
-                 gamma=0.99, tau=0.005, target_update_every=0, loss="huber", device="cpu", seed=0):
+                 gamma=0.99, tau=0.005, target_update_every=0, loss="huber", device="cpu", seed=0,
+                 shared_torso=False, adam_eps=1e-8):
         if agent not in AGENTS:
             raise ValueError(f"unknown agent {agent!r}; choose one of {', '.join(AGENTS)}")
         if target not in TARGETS:
@@ -352,93 +429,129 @@ class Agent:
         self.device = torch.device(device)
         with torch.random.fork_rng(devices=[]):  # the one seeding point of the weights
             torch.manual_seed(seed)
-            self.q_online = QNetworks(obs_dim, self.nvec, hidden).to(self.device)
+            self.q_online = QNetworks(obs_dim, self.nvec, hidden, shared_torso).to(self.device)
         self.q_target = copy.deepcopy(self.q_online).requires_grad_(False)
         # fused Adam: one kernel for all parameters, 2.4x faster here than the default (FACTS §4)
-        self.optimizer = torch.optim.Adam(self.q_online.parameters(), lr=lr, fused=True)
+        self.optimizer = torch.optim.Adam(self.q_online.parameters(), lr=lr, eps=adam_eps, fused=True)
         self.rng = np.random.default_rng(seed)  # exploration
         self.epsilon = 1.0
         self.updates = 0
 
+    def valid(self, mask):
+        """The valid outputs of each head from the env's mask of sub-actions (see
+        :class:`Batch`): (B, K^1 + ... + K^n) bool -> (n, B, max K) bool; None stays None."""
+        if mask is None:
+            return None
+        per_sub_action = torch.split(mask, self.env_nvec, dim=-1)  # n x (B, K^k)
+        heads = per_sub_action if self.kind == "man" else [joint_mask(per_sub_action)]
+        valid = torch.zeros((self.n, mask.shape[0], max(self.nvec)), dtype=torch.bool, device=mask.device)
+        for k, valid_k in enumerate(heads):
+            valid[k, :, : valid_k.shape[-1]] = valid_k
+        return valid
+
     # -- acting ------------------------------------------------------------------------------
 
     @torch.no_grad()
-    def act(self, obs, explore=True) -> np.ndarray:
+    def act(self, obs, explore=True, mask=None) -> np.ndarray:
         """Choose ``a^1, ..., a^n`` one after another (Algorithm 1, lines 5-7), ε-greedily per
-        sub-action; returns the env action (sub-actions, whatever head the agent has)."""
+        sub-action; returns the env action (sub-actions, whatever head the agent has).
+        ``mask``: the valid sub-actions, :func:`env_mask` of the env's info, or None."""
         net = self.q_online
-        u = torch.zeros((1, net.width), device=self.device)  # u^1 = s, the codes still empty
-        u[0, : net.obs_dim] = torch.as_tensor(np.ravel(obs), dtype=torch.float32)
+        s = torch.as_tensor(np.asarray(obs), device=self.device)[None]  # (1, *obs_shape)
+        valid = None if mask is None else self.valid(torch.as_tensor(mask, device=self.device)[None])
+        phi = net.encode(s)  # (n, 1, F)
+        u = torch.zeros((1, net.width), device=self.device)  # the codes still empty
         a = []
         for k, K in enumerate(self.nvec):
             if explore and self.rng.random() < self.epsilon:
-                a.append(int(self.rng.integers(K)))
+                if valid is None:
+                    a.append(int(self.rng.integers(K)))
+                else:  # uniformly among the valid ones
+                    a.append(int(self.rng.choice(np.flatnonzero(valid[k, 0, :K].cpu().numpy()))))
             else:
-                a.append(int(net.level(k, u).argmax()))
+                u[:, : net.features] = phi[k]
+                q_k = net.level(k, u)  # (1, K)
+                if valid is not None:
+                    q_k = q_k.masked_fill(~valid[k, :, :K], -math.inf)
+                a.append(int(q_k.argmax()))
             if k < self.n - 1:
                 u[0, net.offsets[k] + a[k]] = 1.0  # u^{k+1} = (u^k, a^k)
         return np.array(a) if self.kind == "man" else split_index(a[0], self.env_nvec)
 
     @torch.no_grad()
-    def greedy(self, s):
+    def greedy(self, s, valid=None):
         """The greedy chain of the online nets, ``A^k = argmax Q^k((s, A^{1:k-1}); θ^k)``
-        (Algorithm 1, the argmax line). ``s``: (B, d). Returns (B, n) long."""
+        (Algorithm 1, the argmax line), over the valid actions (``valid`` from :meth:`valid`).
+        ``s``: (B, *obs_shape). Returns (B, n) long."""
         net, B = self.q_online, s.shape[0]
+        phi = net.encode(s)  # (n, B, F)
         u = torch.zeros((B, net.width), device=s.device)
-        u[:, : net.obs_dim] = s
         a = torch.zeros((B, self.n), dtype=torch.long, device=s.device)
         rows = torch.arange(B, device=s.device)
-        for k in range(self.n):
-            a[:, k] = net.level(k, u).argmax(dim=-1)
+        for k, K in enumerate(self.nvec):
+            u[:, : net.features] = phi[k]
+            q_k = net.level(k, u)  # (B, K)
+            if valid is not None:
+                q_k = q_k.masked_fill(~valid[k, :, :K], -math.inf)
+            a[:, k] = q_k.argmax(dim=-1)
             if k < self.n - 1:
                 u[rows, net.offsets[k] + a[:, k]] = 1.0  # u^{k+1} = (u^k, A^k)
         return a
 
     # -- targets -----------------------------------------------------------------------------
 
-    def values(self, s, prefix=None):
+    def values(self, s, prefix=None, valid=None):
         """Double-DQN value of every level, ``v[:, k] = Q^k(u^k, A^k; θ⁻^k)`` with
-        ``A^k = argmax Q^k(u^k, ·; θ^k)`` (online selects, target evaluates).
+        ``A^k = argmax Q^k(u^k, ·; θ^k)`` over the valid actions (online selects, target
+        evaluates).
 
         ``u^k`` carries ``prefix[:, :k-1]``; with ``prefix=None`` it carries the greedy chain
-        of the online nets. ``s``: (B, d). Returns (B, n).
+        of the online nets. ``s``: (B, *obs_shape). Returns (B, n).
         """
         if prefix is None:
-            prefix = self.greedy(s)  # (B, n): A^1_next, ..., A^n_next
-            u = self.q_target.enrich(s, prefix)  # (n, B, width)
-            q = self.q_target(u).gather(-1, prefix.T[..., None]).squeeze(-1)  # (n, B)
-            return q.T
-        u = self.q_target.enrich(s, prefix)  # (n, B, width)
-        return double_q(self.q_online(u), self.q_target(u)).T  # (B, n)
+            prefix = self.greedy(s, valid)  # (B, n): A^1_next, ..., A^n_next
+            q = self.q_target(self.q_target.enrich(s, prefix))  # (n, B, max K)
+            return q.gather(-1, prefix.T[..., None]).squeeze(-1).T  # (B, n)
+        q_online = self.q_online(self.q_online.enrich(s, prefix))  # (n, B, max K)
+        if valid is not None:
+            q_online = q_online.masked_fill(~valid, -math.inf)
+        return double_q(q_online, self.q_target(self.q_target.enrich(s, prefix))).T  # (B, n)
 
     @torch.no_grad()
-    def targets(self, s, a, r, s_next, terminated):
-        """``y^k`` for every level: (B, n). ``a`` are the head's actions (flat for DQN)."""
+    def targets(self, s, a, r, s_next, terminated, mask=None, mask_next=None):
+        """``y^k`` for every level: (B, n). ``a`` are the head's actions (flat for DQN);
+        ``mask``, ``mask_next``: the env's masks of s and s' (see :class:`Batch`), or None."""
+        valid_next = self.valid(mask_next)
         if self.kind == "dqn":
             q_next_target = self.q_target(self.q_target.enrich(s_next, a))[0]  # (B, K)
+            if valid_next is not None:
+                q_next_target = q_next_target.masked_fill(~valid_next[0], -math.inf)
             return dqn_target(r, terminated, self.gamma, q_next_target)[:, None]
         if self.kind == "ddqn":
-            u_next = self.q_target.enrich(s_next, a)  # (1, B, width)
-            q_next_online, q_next_target = self.q_online(u_next)[0], self.q_target(u_next)[0]
+            q_next_online = self.q_online(self.q_online.enrich(s_next, a))[0]  # (B, K)
+            if valid_next is not None:
+                q_next_online = q_next_online.masked_fill(~valid_next[0], -math.inf)
+            q_next_target = self.q_target(self.q_target.enrich(s_next, a))[0]  # (B, K)
             return ddqn_target(r, terminated, self.gamma, q_next_online, q_next_target)[:, None]
         if self.target == "chain":
-            u1_next = self.q_target.enrich(s_next, a)[0]  # (B, width): u^1_{t+1} = s_{t+1}
-            v1_next = double_q(self.q_online.level(0, u1_next), self.q_target.level(0, u1_next))
-            return chain_target(r, terminated, self.gamma, self.values(s, a), v1_next)
+            v1_next = self.values(s_next, a, valid_next)[:, 0]  # u^1_{t+1} = s_{t+1}: no prefix
+            return chain_target(r, terminated, self.gamma, self.values(s, a, self.valid(mask)), v1_next)
         prefix = None if self.target == "paper" else a  # paper: greedy chain; code: own a_t
-        return man_target(r, terminated, self.gamma, self.values(s_next, prefix))
+        return man_target(r, terminated, self.gamma, self.values(s_next, prefix, valid_next))
 
     # -- learning ----------------------------------------------------------------------------
 
     def update(self, batch: Batch) -> float:
         """One gradient step on the loss of Section IV-B for all n networks; returns the loss.
 
-        ``L = sum_k E[(y^k − Q^k(u^k_t, a^k_t))^2]``: the networks share no parameters, so the
-        sum gives each ``θ^k`` the gradient of its own loss (Algorithm 1 accumulates Δ^k per k).
+        ``L = sum_k E[(y^k − Q^k(u^k_t, a^k_t))^2]``: networks with torsos of their own share
+        no parameters, so the sum gives each ``θ^k`` the gradient of its own loss (Algorithm 1
+        accumulates Δ^k per k); a shared torso gets the sum of the n gradients.
         """
-        s, a_env, r, s_next, terminated = (torch.as_tensor(x, device=self.device) for x in batch)
+        s, a_env, r, s_next, terminated, mask, mask_next = (
+            None if x is None else torch.as_tensor(x, device=self.device) for x in batch)
         a = a_env if self.kind == "man" else flat_index(a_env, self.env_nvec)[:, None]  # (B, n)
-        y = self.targets(s, a, r, s_next, terminated)  # (B, n)
+        y = self.targets(s, a, r, s_next, terminated, mask, mask_next)  # (B, n)
         q = self.q_online(self.q_online.enrich(s, a))  # (n, B, max K)
         q_taken = q.gather(-1, a.T[..., None]).squeeze(-1).T  # (B, n): Q^k(u^k_t, a^k_t)
         td_loss = F.smooth_l1_loss if self.loss == "huber" else F.mse_loss
@@ -487,28 +600,51 @@ class Agent:
 
 
 class ReplayBuffer:
-    """Uniform experience replay (Section III-A) in preallocated numpy arrays."""
+    """Uniform experience replay (Section III-A) in preallocated numpy arrays.
 
-    FIELDS = ("s", "a", "r", "s_next", "terminated")
+    ``mask_dim > 0`` also keeps the action masks of s and s' (K^1 + ... + K^n bools each), so
+    that the greedy max of a target runs over the actions that were valid at s'.
+    """
 
-    def __init__(self, capacity, obs_dim, n):
+    def __init__(self, capacity, obs_dim, n, mask_dim=0):
+        self.fields = ["s", "a", "r", "s_next", "terminated"] + (["mask", "mask_next"] if mask_dim else [])
         self.s = np.zeros((capacity, obs_dim), np.float32)
         self.a = np.zeros((capacity, n), np.int64)
         self.r = np.zeros(capacity, np.float32)
         self.s_next = np.zeros((capacity, obs_dim), np.float32)
         self.terminated = np.zeros(capacity, np.float32)
+        if mask_dim:
+            self.mask = np.zeros((capacity, mask_dim), bool)
+            self.mask_next = np.zeros((capacity, mask_dim), bool)
         self.capacity, self.size, self.pos = capacity, 0, 0
 
-    def add(self, s, a, r, s_next, terminated):
+    def add(self, s, a, r, s_next, terminated, mask=None, mask_next=None):
         i = self.pos
         self.s[i], self.a[i], self.r[i], self.s_next[i], self.terminated[i] = (
             np.ravel(s), a, r, np.ravel(s_next), terminated)
+        if "mask" in self.fields:
+            self.mask[i] = mask
+            # a terminal s' may have no valid action at all (the stacking pool is empty); its
+            # value is multiplied by 1 - D = 0 anyway, so store it as all-valid to keep max finite
+            self.mask_next[i] = True if terminated else mask_next
         self.pos = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
     def sample(self, batch_size, rng) -> Batch:
         i = rng.integers(self.size, size=batch_size)
-        return Batch(self.s[i], self.a[i], self.r[i], self.s_next[i], self.terminated[i])
+        return Batch(*(getattr(self, name)[i] for name in self.fields))
+
+    def state_dict(self) -> dict:
+        """The stored transitions (as tensors) and the write position."""
+        return {"pos": self.pos, "size": self.size,
+                **{name: torch.from_numpy(getattr(self, name)[: self.size].copy()) for name in self.fields}}
+
+    def load_state_dict(self, state):
+        if state["size"] > self.capacity:
+            raise ValueError(f"the checkpoint holds {state['size']} transitions, the buffer only {self.capacity}")
+        for name in self.fields:
+            getattr(self, name)[: state["size"]] = state[name].numpy()
+        self.pos, self.size = state["pos"], state["size"]
 
 
 @dataclass
@@ -522,9 +658,13 @@ class Config:
     steps: int = 30_000
     """Environment steps. Smaller than a paper run so that a 6-D maze takes minutes."""
     hidden: tuple[int, ...] = (128, 128)
-    """Hidden widths of each Q-network. The paper: 256-512-256 (``Config.paper()``)."""
+    """Hidden widths of each Q-network's head. The paper: 256-512-256 (``Config.paper()``)."""
+    shared_torso: bool = False
+    """Frames only: one Nature CNN torso for all sub-action heads instead of one per head."""
     lr: float = 1e-3
     """Adam learning rate (the authors' MAN maze code: 1e-3)."""
+    adam_eps: float = 1e-8
+    """Adam's ε (PyTorch's default; Atari: 1.5e-4)."""
     gamma: float = 0.99
     """Discount."""
     tau: float = 0.005
@@ -551,6 +691,8 @@ class Config:
     """Greedy evaluation every that many steps (0: only at the end)."""
     eval_episodes: int = 100
     """Episodes of each greedy evaluation."""
+    eval_epsilon: float = 0.0
+    """ε of the evaluation episodes: 0 is greedy; the Atari protocol plays with 0.05."""
     checkpoint_every: int = 0
     """Emit a :class:`Checkpoint` event every that many steps (0: never); the caller saves
     ``Trainer.state_dict()``."""
@@ -568,6 +710,24 @@ class Config:
         a 10k-step burn-in."""
         return cls(**{"hidden": (256, 512, 256), "loss": "mse", "learning_starts": 10_000,
                       **overrides})
+
+    @classmethod
+    def stack(cls, **overrides) -> "Config":
+        """Block stacking (Section V-B) as the authors train it: 20k steps, Adam 3e-4, soft
+        target τ 0.005, ε 1 → 0.1 over 10k steps; evaluations every 2k steps."""
+        return cls(**{"steps": 20_000, "lr": 3e-4, "eval_every": 2_000, **overrides})
+
+    @classmethod
+    def atari(cls, **overrides) -> "Config":
+        """Atari (Section V-C) after van Hasselt et al. 2016 and the paper: Nature CNN with a
+        512-unit layer, Adam 6.25e-5 (ε 1.5e-4), 10M agent steps, replay 1M, learning from 50k,
+        one update every 4 agent steps, a hard target copy every 10k agent steps (2,500
+        updates), ε 1 → 0.1 over 1M agent steps; evaluation at ε = 0.05. Huber loss: the
+        DQN papers' error clipping."""
+        return cls(**{"steps": 10_000_000, "hidden": (512,), "lr": 6.25e-5, "adam_eps": 1.5e-4,
+                      "buffer_size": 1_000_000, "learning_starts": 50_000, "train_every": 4,
+                      "target_update_every": 2_500, "eps_decay_steps": 1_000_000, "eval_every": 250_000,
+                      "eval_episodes": 10, "eval_epsilon": 0.05, **overrides})
 
     def validate(self):
         """Raise ValueError naming the first setting that cannot run."""
@@ -590,7 +750,9 @@ class Config:
             raise ValueError(f"gamma must be in [0, 1], not {self.gamma}")
         if not 0 < self.tau <= 1:
             raise ValueError(f"tau must be in (0, 1], not {self.tau}")
-        for name in ("eps_start", "eps_end"):
+        if not self.adam_eps > 0:
+            raise ValueError(f"adam_eps must be positive, not {self.adam_eps}")
+        for name in ("eps_start", "eps_end", "eval_epsilon"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} must be in [0, 1], not {getattr(self, name)}")
         if self.device not in ("auto", "cpu") and not self.device.startswith("cuda"):
@@ -613,9 +775,10 @@ def linear_schedule(step, start, end, duration):
     return start + (end - start) * min(step / duration, 1.0)
 
 
-def env_spaces(env) -> tuple[int, tuple[int, ...]]:
-    """``(obs_dim, nvec)`` of an env that MAN can run: a flat Box observation and a
-    MultiDiscrete (or Discrete, one sub-action) action space. Raises ValueError otherwise."""
+def env_spaces(env) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """``(obs_shape, nvec)`` of an env that MAN can run: a flat Box observation or a (C, H, W)
+    uint8 stack of frames, and a MultiDiscrete (or Discrete, one sub-action) action space.
+    Raises ValueError otherwise."""
     space = env.action_space
     if isinstance(space, gym.spaces.Discrete):
         nvec = (int(space.n),)
@@ -624,17 +787,27 @@ def env_spaces(env) -> tuple[int, tuple[int, ...]]:
     else:
         raise ValueError(f"the action space must be Discrete or a flat MultiDiscrete, not {space}")
     obs = env.observation_space
-    if not isinstance(obs, gym.spaces.Box) or len(obs.shape) != 1:
-        raise ValueError(f"the observation space must be a flat Box, not {obs}")
-    return int(obs.shape[0]), nvec
+    frames = isinstance(obs, gym.spaces.Box) and len(obs.shape) == 3 and obs.dtype == np.uint8
+    if not isinstance(obs, gym.spaces.Box) or not (len(obs.shape) == 1 or frames):
+        raise ValueError(f"the observation space must be a flat Box or (C, H, W) uint8 frames, not {obs}")
+    return tuple(int(d) for d in obs.shape), nvec
 
 
 def make_agent(env, config: Config) -> Agent:
     """The agent that ``config`` describes, shaped for ``env``'s spaces."""
-    obs_dim, nvec = env_spaces(env)
-    return Agent(obs_dim, nvec, config.agent, config.target, config.hidden, config.lr,
+    obs_shape, nvec = env_spaces(env)
+    return Agent(obs_shape, nvec, config.agent, config.target, config.hidden, config.lr,
                  config.gamma, config.tau, config.target_update_every, config.loss,
-                 resolve_device(config.device), config.seed)
+                 resolve_device(config.device), config.seed, config.shared_torso, config.adam_eps)
+
+
+def make_buffer(capacity, obs_shape, nvec, masked) -> "ReplayBuffer | FrameReplayBuffer":
+    """The replay buffer for these spaces: frames are stored once each (:class:`FrameReplayBuffer`)."""
+    if len(obs_shape) == 1:
+        return ReplayBuffer(capacity, obs_shape[0], len(nvec), sum(nvec) if masked else 0)
+    if masked:
+        raise ValueError("action masks are not supported with frame observations")
+    return FrameReplayBuffer(capacity, obs_shape, len(nvec))
 
 
 def env_action(space, a):
@@ -650,15 +823,17 @@ class Episode(NamedTuple):
     return_: float
     length: int
     success: bool
+    metrics: dict  # the env's info["episode_metrics"] at the episode's end, e.g. {"height": 4.0}
 
 
 class Evaluation(NamedTuple):
-    """One greedy evaluation (a row of eval.csv)."""
+    """One evaluation (a row of eval.csv)."""
 
     step: int
     mean_return: float
     success_rate: float
     episodes: int
+    metrics: dict  # mean_<name>: the mean of each info["episode_metrics"] entry over the episodes
 
 
 class Checkpoint(NamedTuple):
@@ -671,28 +846,41 @@ class Diverged(RuntimeError):
     """The loss became NaN or infinite."""
 
 
-def evaluate(agent, env, episodes, seed) -> tuple[float, float]:
-    """Greedy (ε = 0) episodes; episode i resets with ``seed + i``.
-    Returns (mean return, success rate), success from ``info["is_success"]``."""
-    returns, successes = [], []
+def evaluate(agent, env, episodes, seed, epsilon=0.0, step=0, episode_end=None) -> Evaluation:
+    """Evaluation episodes; episode i resets with ``seed + i``, so that every evaluation sees
+    the same episodes. Greedy, or with probability ``epsilon`` a uniformly random (valid) joint
+    action (the Atari protocol, ε = 0.05), drawn from ``seed`` too. Success comes from
+    ``info["is_success"]``; ``metrics`` holds the mean of every ``info["episode_metrics"]`` entry.
+    ``episode_end(i, env)``, if given, is called at the end of episode i (to render it, say)."""
+    rng = np.random.default_rng(seed)
+    env.action_space.seed(seed)
+    returns, successes, metrics = [], [], {}
     for i in range(episodes):
         obs, info = env.reset(seed=seed + i)
         total, done = 0.0, False
         while not done:
-            a = agent.act(obs, explore=False)
-            obs, reward, terminated, truncated, info = env.step(env_action(env.action_space, a))
+            if epsilon > 0 and rng.random() < epsilon:
+                a = env.action_space.sample(mask=info.get("action_mask"))
+            else:
+                a = env_action(env.action_space, agent.act(obs, explore=False, mask=env_mask(info)))
+            obs, reward, terminated, truncated, info = env.step(a)
             total += float(reward)
             done = terminated or truncated
         returns.append(total)
         successes.append(bool(info.get("is_success", False)))
-    return float(np.mean(returns)), float(np.mean(successes))
+        for name, value in info.get("episode_metrics", {}).items():
+            metrics.setdefault(f"mean_{name}", []).append(float(value))
+        if episode_end is not None:
+            episode_end(i, env)
+    return Evaluation(step, float(np.mean(returns)), float(np.mean(successes)), episodes,
+                      {name: float(np.mean(values)) for name, values in metrics.items()})
 
 
 class Trainer:
     """The one training loop for every agent (Algorithm 1): act, store, sample, update.
 
     ``callback(event)`` receives an :class:`Episode` after every training episode, an
-    :class:`Evaluation` after every greedy evaluation (the last one at the end of the run) and
+    :class:`Evaluation` after every evaluation (the last one at the end of the run) and
     a :class:`Checkpoint` every ``config.checkpoint_every`` steps. ``state_dict()`` and
     ``load_state_dict()`` save and restore all of a run, so that a resumed run continues
     exactly as the uninterrupted one would (same episodes, same weights).
@@ -703,31 +891,32 @@ class Trainer:
         self.env, self.config = env, config
         self.eval_env = eval_env if eval_env is not None else copy.deepcopy(env)
         self.agent = make_agent(env, config)
-        obs_dim, nvec = env_spaces(env)
-        self.buffer = ReplayBuffer(config.buffer_size, obs_dim, len(nvec))
+        obs_shape, nvec = env_spaces(env)
+        self.obs, info = env.reset(seed=config.seed)  # the episode under way
+        self.mask = env_mask(info)  # the valid sub-actions at self.obs; None: every one is
+        self.buffer = make_buffer(config.buffer_size, obs_shape, nvec, masked=self.mask is not None)
         self.rng = np.random.default_rng(config.seed + 1)  # replay sampling
         self.step = self.episode = 0
-        self.obs, self.episode_return, self.episode_length = None, 0.0, 0  # the episode under way
+        self.episode_return, self.episode_length = 0.0, 0
         self.last_loss = math.nan
 
     def run(self, callback: Callable | None = None, stop: Callable | None = None) -> Evaluation | None:
-        """Train until ``config.steps`` environment steps; returns the final greedy evaluation.
+        """Train until ``config.steps`` environment steps; returns the final evaluation.
 
         ``stop()`` is asked before every step; when it says True the run returns None at once,
         between two steps, and can go on later from ``state_dict()``. Raises :class:`Diverged`
         when the loss stops being finite.
         """
         c, agent, emit = self.config, self.agent, callback or (lambda event: None)
-        if self.obs is None:
-            self.obs, _ = self.env.reset(seed=c.seed)
         while self.step < c.steps:
             if stop is not None and stop():
                 return None
             agent.epsilon = linear_schedule(self.step, c.eps_start, c.eps_end, c.eps_decay_steps)
-            a = agent.act(self.obs)
+            a = agent.act(self.obs, mask=self.mask)
             obs_next, reward, terminated, truncated, info = self.env.step(env_action(self.env.action_space, a))
+            mask_next = env_mask(info)
             # obs_next is the true s_{t+1} even at truncation, which bootstraps (only D_t cuts)
-            self.buffer.add(self.obs, a, reward, obs_next, terminated)
+            self.buffer.add(self.obs, a, reward, obs_next, terminated, self.mask, mask_next)
             self.step += 1
             self.episode_return += float(reward)
             self.episode_length += 1
@@ -735,12 +924,13 @@ class Trainer:
                 self.last_loss = agent.update(self.buffer.sample(c.batch_size, self.rng))
                 if not math.isfinite(self.last_loss):
                     raise Diverged(f"the loss became {self.last_loss} at step {self.step}")
-            self.obs = obs_next
+            self.obs, self.mask = obs_next, mask_next
             if terminated or truncated:
                 self.episode += 1
                 emit(Episode(self.step, self.episode, self.episode_return, self.episode_length,
-                             bool(info.get("is_success", False))))
-                self.obs, _ = self.env.reset()
+                             bool(info.get("is_success", False)), dict(info.get("episode_metrics", {}))))
+                self.obs, info = self.env.reset()
+                self.mask = env_mask(info)
                 self.episode_return, self.episode_length = 0.0, 0
             if c.eval_every and self.step % c.eval_every == 0 and self.step < c.steps:
                 emit(self.evaluate())
@@ -751,16 +941,14 @@ class Trainer:
         return final
 
     def evaluate(self, episodes: int | None = None) -> Evaluation:
-        episodes = episodes or self.config.eval_episodes
-        mean_return, success_rate = evaluate(self.agent, self.eval_env, episodes, self.config.eval_seed)
-        return Evaluation(self.step, mean_return, success_rate, episodes)
+        c = self.config
+        return evaluate(self.agent, self.eval_env, episodes or c.eval_episodes, c.eval_seed, c.eval_epsilon, self.step)
 
     def state_dict(self) -> dict:
         """All of the run, as tensors and plain values (``torch.load(weights_only=True)`` reads
         it): the agent's training state, the replay buffer, the counters, the episode under way,
         every RNG, and the training env itself, pickled (its position and its RNG). The
         evaluation env needs nothing: every evaluation reseeds it."""
-        b = self.buffer
         try:
             env = pickle.dumps(self.env)
         except Exception as error:
@@ -769,11 +957,11 @@ class Trainer:
             "format": CHECKPOINT_FORMAT,
             "env_id": getattr(self.env.spec, "id", None),
             "step": self.step, "episode": self.episode,
-            "obs": None if self.obs is None else torch.as_tensor(np.asarray(self.obs)),
+            "obs": torch.as_tensor(np.asarray(self.obs)),
+            "mask": None if self.mask is None else torch.from_numpy(self.mask),
             "episode_return": self.episode_return, "episode_length": self.episode_length,
             "agent": self.agent.training_state(),
-            "buffer": {"pos": b.pos, "size": b.size, **{name: torch.from_numpy(getattr(b, name)[: b.size].copy())
-                                                         for name in ReplayBuffer.FIELDS}},
+            "buffer": self.buffer.state_dict(),
             "rng": self.rng.bit_generator.state,
             "torch_rng": torch.get_rng_state(),
             "env": torch.frombuffer(bytearray(env), dtype=torch.uint8),
@@ -784,17 +972,13 @@ class Trainer:
         if state.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"checkpoint format {state.get('format')!r}, this man reads format {CHECKPOINT_FORMAT}")
         self.agent.load_training_state(state["agent"])
-        b, saved = self.buffer, state["buffer"]
-        if saved["size"] > b.capacity:
-            raise ValueError(f"the checkpoint holds {saved['size']} transitions, the buffer only {b.capacity}")
-        for name in ReplayBuffer.FIELDS:
-            getattr(b, name)[: saved["size"]] = saved[name].numpy()
-        b.pos, b.size = saved["pos"], saved["size"]
+        self.buffer.load_state_dict(state["buffer"])
         self.rng.bit_generator.state = state["rng"]
         torch.set_rng_state(state["torch_rng"])
         self.env = pickle.loads(state["env"].numpy().tobytes())  # a checkpoint is trusted input
         self.step, self.episode = state["step"], state["episode"]
-        self.obs = None if state["obs"] is None else state["obs"].numpy()
+        self.obs = state["obs"].numpy()
+        self.mask = None if state["mask"] is None else state["mask"].numpy()
         self.episode_return, self.episode_length = state["episode_return"], state["episode_length"]
 
 

@@ -103,7 +103,7 @@ def test_act_follows_the_greedy_chain_of_the_batched_targets():
 def test_reward_enters_every_level_except_in_the_chain_reading(target):
     agent = man.Agent(obs_dim=3, nvec=(3, 3, 3), hidden=(8,), target=target, seed=2)
     (batch,) = batches(3, (3, 3, 3), 1)
-    s, a, r, s_next, d = (torch.as_tensor(x) for x in batch)
+    s, a, r, s_next, d = (torch.as_tensor(x) for x in batch[:5])
     change = agent.targets(s, a, r + 1.0, s_next, d) - agent.targets(s, a, r, s_next, d)
     expected = torch.ones_like(change) if target != "chain" else torch.tensor([0.0, 0.0, 1.0]).expand_as(change)
     torch.testing.assert_close(change, expected)
@@ -113,7 +113,7 @@ def test_paper_and_code_readings_differ_only_in_the_next_prefix():
     kwargs = dict(obs_dim=3, nvec=(3, 3), hidden=(8,), seed=4)
     paper, code = man.Agent(target="paper", **kwargs), man.Agent(target="code", **kwargs)
     (batch,) = batches(3, (3, 3), 1, batch_size=64)
-    s, a, r, s_next, d = (torch.as_tensor(x) for x in batch)
+    s, a, r, s_next, d = (torch.as_tensor(x) for x in batch[:5])
     greedy = paper.greedy(s_next)
     torch.testing.assert_close(paper.targets(s, a, r, s_next, d), code.targets(s, greedy, r, s_next, d))
     assert not torch.allclose(paper.targets(s, a, r, s_next, d), code.targets(s, a, r, s_next, d))
@@ -166,9 +166,107 @@ def test_chain_reading_deep_target_by_its_definition():
     """k < n: the same-step value of level k+1; k = n: r + γ (1 − D) V^1(s_{t+1})."""
     agent = man.Agent(obs_dim=3, nvec=(3, 2, 4), hidden=(8,), target="chain", seed=5)
     (batch,) = batches(3, (3, 2, 4), 1)
-    s, a, r, s_next, d = (torch.as_tensor(x) for x in batch)
+    s, a, r, s_next, d = (torch.as_tensor(x) for x in batch[:5])
     y = agent.targets(s, a, r, s_next, d)
     with torch.no_grad():
         v_now, v_next = agent.values(s, a), agent.values(s_next, a)
     torch.testing.assert_close(y[:, :2], v_now[:, 1:])
     torch.testing.assert_close(y[:, 2], r + agent.gamma * (1 - d) * v_next[:, 0])
+
+
+def test_grouped_cnn_torsos_equal_separate_cnns():
+    """n Nature CNNs as one grouped convolution per layer: the outputs and gradients of n separate CNNs."""
+    torch.manual_seed(0)
+    torso = man.NatureCNN((4, 84, 84), copies=2)
+    separate = []
+    for g in range(2):
+        convs = [nn.Conv2d(c.in_channels // 2, c.out_channels // 2, c.kernel_size, c.stride) for c in torso.convs]
+        for conv, grouped in zip(convs, torso.convs):
+            out = conv.out_channels
+            conv.weight.data.copy_(grouped.weight.data[g * out:(g + 1) * out])
+            conv.bias.data.copy_(grouped.bias.data[g * out:(g + 1) * out])
+        separate.append(nn.Sequential(convs[0], nn.ReLU(), convs[1], nn.ReLU(), convs[2], nn.ReLU(), nn.Flatten()))
+    frames = torch.randint(0, 256, (3, 4, 84, 84), dtype=torch.uint8)
+    phi = torso(frames)  # (2, 3, 3136)
+    assert phi.shape == (2, 3, 3136) and torso.features == 3136
+    weights = torch.randn(2, 3, 3136)
+    (phi * weights).sum().backward()
+    for g, cnn in enumerate(separate):
+        expected = cnn(frames.float() / 255)
+        torch.testing.assert_close(phi[g], expected)
+        (expected * weights[g]).sum().backward()
+        for conv, grouped in zip(cnn[::2], torso.convs):
+            out = conv.out_channels
+            torch.testing.assert_close(grouped.weight.grad[g * out:(g + 1) * out], conv.weight.grad)
+
+
+def test_shared_torso_has_one_cnn_and_trains_on_frames():
+    kwargs = dict(obs_dim=(4, 84, 84), nvec=(9, 2), hidden=(16,), lr=1e-3, seed=0)
+    separate, shared = man.Agent(**kwargs), man.Agent(shared_torso=True, **kwargs)
+    count = lambda agent: sum(p.numel() for p in agent.q_online.torso.parameters())  # noqa: E731
+    assert count(separate) == 2 * count(shared)
+    rng = np.random.default_rng(0)
+    frames = lambda: rng.integers(0, 256, (8, 4, 84, 84), dtype=np.uint8)  # noqa: E731
+    batch = man.Batch(frames(), np.stack([rng.integers(9, size=8), rng.integers(2, size=8)], -1),
+                      rng.normal(size=8).astype(np.float32), frames(), np.zeros(8, np.float32))
+    for agent in (separate, shared):
+        before = [p.clone() for p in agent.q_online.torso.parameters()]
+        assert np.isfinite(agent.update(batch))
+        assert all(not torch.equal(b, p) for b, p in zip(before, agent.q_online.torso.parameters()))
+        action = agent.act(batch.s[0], explore=False)
+        assert action.shape == (2,) and 0 <= action[0] < 9 and 0 <= action[1] < 2
+
+
+def test_joint_mask_follows_the_flat_index():
+    masks = [torch.tensor([[True, False, True]]), torch.tensor([[False, True]])]
+    joint = man.joint_mask(masks)[0]
+    for a1 in range(3):
+        for a2 in range(2):
+            assert joint[man.flat_index(np.array([a1, a2]), (3, 2))] == (masks[0][0, a1] and masks[1][0, a2])
+
+
+@pytest.mark.parametrize("kind", man.AGENTS)
+def test_agents_never_act_outside_the_mask(kind):
+    """In 1000 random states with random masks, greedy and exploring, every sub-action is valid."""
+    agent = man.Agent(obs_dim=5, nvec=(4, 14), agent=kind, hidden=(16,), seed=1)
+    rng = np.random.default_rng(0)
+    for explore, epsilon in ((False, 0.0), (True, 0.5)):
+        agent.epsilon = epsilon
+        for _ in range(500):
+            mask = np.concatenate([rng.random(4) < 0.4, np.ones(14, bool)])
+            mask[rng.integers(4)] = True  # at least one type is left
+            a = agent.act(rng.normal(size=5).astype(np.float32), explore=explore, mask=mask)
+            assert mask[a[0]] and mask[4 + a[1]]
+
+
+@pytest.mark.parametrize("kind", man.AGENTS)
+def test_target_maxes_only_over_valid_next_actions(kind):
+    """Masking every next action but one makes the target that action's value."""
+    agent = man.Agent(obs_dim=3, nvec=(3, 2), agent=kind, target="code", hidden=(8,), seed=2)
+    (batch,) = batches(3, (3, 2), 1, batch_size=4)
+    s, a, r, s_next, d = (torch.as_tensor(x) for x in batch[:5])
+    a = a if kind == "man" else man.flat_index(a, (3, 2))[:, None]
+    only = torch.tensor([[False, True, False, True, False]]).expand(4, 5)  # a^1 = 1 and a^2 = 0 only
+    y = agent.targets(s, a, r, s_next, d, mask=only, mask_next=only)
+    prefix = torch.tensor([[1, 0]]).expand(4, 2)
+    with torch.no_grad():
+        if kind == "man":  # code reading: u^2_{t+1} carries the transition's own a^1_t
+            q = agent.q_target(agent.q_target.enrich(s_next, a))  # (2, B, 3)
+            v = torch.stack([q[0, :, 1], q[1, :, 0]], dim=-1)
+            expected = man.man_target(r, d, agent.gamma, v)
+        else:
+            flat = man.flat_index(prefix, (3, 2))[:, None]
+            q = agent.q_target(agent.q_target.enrich(s_next, flat))[0]  # (B, 6)
+            expected = (r + agent.gamma * (1 - d) * q.gather(-1, flat).squeeze(-1))[:, None]
+    torch.testing.assert_close(y, expected)
+
+
+def test_epsilon_evaluation_is_repeatable_and_differs_from_greedy():
+    import envs  # noqa: F401
+    import gymnasium as gym
+
+    env = gym.make("man/Maze-v0", dims=2)
+    agent = man.Agent(obs_dim=4, nvec=(3, 3), hidden=(8,), seed=0)
+    first, again = (man.evaluate(agent, env, 5, seed=7, epsilon=0.5) for _ in range(2))
+    assert first == again
+    assert man.evaluate(agent, env, 5, seed=7) != first
