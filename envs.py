@@ -3,6 +3,8 @@
 Importing this module registers them with gymnasium:
 
 - ``man/Maze-v0``: the N-dimensional maze of Section V-A (:class:`MazeEnv`).
+- ``man/Stack-v0``: block stacking of Section V-B, simulated with PyBullet (:class:`StackEnv`;
+  pybullet is imported only when a StackEnv is made).
 
 ``ENVS`` maps the short names that ``man train`` takes to these ids.
 """
@@ -13,7 +15,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-ENVS = {"maze": "man/Maze-v0"}
+ENVS = {"maze": "man/Maze-v0", "stack": "man/Stack-v0"}
 
 
 class MazeEnv(gym.Env):
@@ -104,3 +106,451 @@ class MazeEnv(gym.Env):
 
 
 gym.register(id="man/Maze-v0", entry_point="envs:MazeEnv")
+
+
+# ---------------------------------------------------------------------------------------------
+# Block stacking (Section V-B)
+# ---------------------------------------------------------------------------------------------
+
+STACK_UNIT = 0.05  # m: the side of the 1x1 block; every length below is in these units
+STACK_COLUMNS = 16  # the table is 16 columns of one unit (§V-B, Fig. "stack_intro")
+STACK_POSITIONS = 14  # the drop positions: the middle 14 of the 16 columns
+# (width, height) in units of each block type; all are one unit deep (y). The paper writes
+# them as height x width x depth: 1x1x1, 1x3x1, 2x3x1, 3x3x1.
+BLOCK_SIZES = ((1, 1), (3, 1), (3, 2), (3, 3))
+# Outlines are snapped to tenths of a unit (StackEnv._outline), so heights or bumpinesses closer
+# than this are equal: it only absorbs the float rounding of sums of tenths.
+SAME = 1e-6
+
+
+def block_columns(block_type, position):
+    """The columns under a block of ``block_type`` dropped at ``position`` (0..13): column
+    ``position + 1`` for the 1-wide block, columns ``position .. position + 2`` for the 3-wide
+    ones (the authors' convention). Either way the block is over the table: §V-B leaves out the
+    two edge positions "since most of blocks in our tasks are of 3 width"."""
+    if BLOCK_SIZES[block_type][0] == 1:
+        return [position + 1]
+    return [position, position + 1, position + 2]
+
+
+def bumpiness(heights):
+    """How uneven an outline is: the sum of ``|h[c+1] - h[c]|`` over neighbouring columns.
+
+    This is the authors' definition (their code, FACTS §2). The paper's text (§V-B) says
+    bumpiness is "calculated by the variance of the outline"; no variance is computed anywhere.
+    """
+    return float(np.abs(np.diff(np.asarray(heights, dtype=np.float64))).sum())
+
+
+def stack_reward(before, after, columns):
+    """The reward of one placement, ``B - H - L - O`` (§V-B; the terms are the authors', FACTS §2).
+
+    ``before``, ``after``: the 16 outline heights (block units) before and after the drop;
+    ``columns``: the columns the block was dropped over (:func:`block_columns`).
+
+    - B, flatness: +1 if the bumpiness went down, 0 if unchanged, -0.3 if it went up.
+    - H, height: 1 if the pile's maximum height grew.
+    - L, landing: 1 if the block did not land on the floor, i.e. a column under it was
+      already above the floor.
+    - O, holes: 0.7 for each column under the block that is lower than the one it rests on
+      (the highest under it): a hole is left below the block there.
+
+    L and O are judged, as the authors judge them, from the outline under the block before the
+    drop, i.e. where it comes to rest if it stays put; a block that then slides or topples is
+    still judged at its drop site. B and H see what the simulation did.
+    """
+    before, after = np.asarray(before, dtype=np.float64), np.asarray(after, dtype=np.float64)
+    flat_before, flat_after = bumpiness(before), bumpiness(after)
+    # B: +1 flatter, -0.3 bumpier, 0 unchanged
+    if flat_after < flat_before - SAME:
+        b = 1.0
+    elif flat_after > flat_before + SAME:
+        b = -0.3
+    else:
+        b = 0.0
+    # H: the maximum height grew
+    h = float(after.max() > before.max() + SAME)
+    under = before[list(columns)]
+    rest = under.max()  # the block rests on the highest column under it
+    # L: it rests on a block, not on the floor
+    l = float(rest > SAME)
+    # O: 0.7 per column under it lower than the one it rests on
+    o = 0.7 * float(np.sum(under < rest - SAME))
+    return b - h - l - o
+
+
+class StackEnv(gym.Env):
+    """Block stacking (Section V-B): place a pool of blocks on a table, as flat and low as possible.
+
+    The authors' PyBullet only draws: their blocks have a fixed base and the heights come from
+    arithmetic (FACTS §2). Here PyBullet simulates: each block is dropped just above what lies
+    under it, falls, lands, and may slide, topple or fall off the table; the outline is then
+    read back from the simulation with rays. A wide block bridging columns of unequal height
+    rests on the highest and leaves holes under it, as in the authors' arithmetic, but a block
+    over an overhang tips over.
+
+    - Table: 16 columns of one unit (0.05 m); four block types, (width, height) in units,
+      0: 1x1, 1: 3x1, 2: 3x2, 3: 3x3 (:data:`BLOCK_SIZES`), all one unit deep.
+    - Pool: ``min_blocks``..``max_blocks`` (7–10) blocks of uniformly drawn types per episode,
+      from the env's seeded RNG, unless ``reset(options={"pool": [types...]})`` gives them. Every
+      block must be placed: the episode ends (terminated) when the pool is empty.
+    - Action: ``MultiDiscrete([4, 14])`` = (block type, position). The type is sub-action 1, as
+      the paper's Q^I picks the type and Q^II the place. Position p drops a 1-wide block over
+      column p + 1, a 3-wide one over columns p..p + 2 (:func:`block_columns`).
+    - Observation (float32, 20): the 16 outline heights divided by ``HEIGHT_SCALE`` (10 units:
+      random piles of 10 blocks are about 5–8 units tall), then the number of blocks of each
+      type left in the pool divided by ``max_blocks``. The authors leave the pool out, so their
+      agent cannot know which blocks are still to come; with it the task is Markov as their
+      arithmetic env defines it (in the simulation the outline still hides what lies under it:
+      holes, or a tilted block that a later one may tip over).
+    - Reward: :func:`stack_reward`, B - H - L - O, of the outlines before and after the drop.
+    - ``info["action_mask"]``: ``(type mask (4,), position mask (14,))``, int8, the format of
+      ``MultiDiscrete.sample(mask=...)``. A type with none left is 0; every position is valid
+      for every type. An action whose type has none left (the authors' env crashes on one)
+      places nothing, leaves the pool as it is, and earns ``INVALID_REWARD`` with
+      ``info["invalid"] = True``; so that an agent that ignores the mask still ends, episodes
+      are truncated after ``max_steps`` steps (2 x max_blocks: valid steps alone never reach it).
+    - ``info["heights"]``: the outline in block units (a 1x1 block on the empty table makes one
+      column 1.0); ``info["pool"]``: the blocks left of each type; ``fell`` (blocks that fell off
+      the table this step, removed from the simulation), ``toppled`` and ``slid`` (the dropped
+      block tilted more than 10°, or came to rest more than half a unit from its drop point),
+      ``settled`` (the pile came to rest within ``MAX_SIM_STEPS``), ``sim_steps``, and episode
+      totals ``fell_total``, ``toppled_total``, ``slid_total``. At the step that ends an episode
+      ``info["episode_metrics"] = {"height": max height, "bumpiness": bumpiness, "fell": blocks
+      that fell off}`` (the paper's two metrics, block units, and the falls). A block that falls
+      off costs nothing beyond B - H - L - O (the authors' blocks cannot fall), so an agent could
+      lower its pile by pushing blocks off: ``fell`` shows whether it does.
+    - ``render()`` (``render_mode="rgb_array"``): a front view of the table from PyBullet's CPU
+      renderer.
+
+    The simulation settings below were chosen by measurement. On 5,100 random drops they stay as
+    close to a finer simulation (1/480 s, 100 solver iterations) as PyBullet's default solver
+    residual and contact threshold do: 476 blocks fell off the table against 446 (406 with the
+    defaults), 896 toppled against 898 (942), and the mean final heights agree within 0.05
+    units; at 190 steps/s against 85 (160). Each env owns its physics client, and every episode
+    starts a new simulation.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4, "episode_metrics": ("height", "bumpiness", "fell")}
+
+    INVALID_REWARD = -1.0  # a type with none left in the pool: about one bad placement
+    HEIGHT_SCALE = 10.0  # units: the outline's scale in the observation
+    TIME_STEP = 1 / 240  # s, PyBullet's default
+    SOLVER_ITERATIONS = 50  # PyBullet's default; with 20, half again as many blocks fall off
+    SOLVER_RESIDUAL = 1e-5  # the solver stops once its residual is this small (default 1e-7)
+    CONTACT_BREAKING = 0.002  # m: contact points apart by more are dropped (default 0.02)
+    FRICTION = 0.5  # Coulomb coefficient, blocks and table (PyBullet's default)
+    DENSITY = 600.0  # kg/m^3, wood: a 1x1 block weighs 75 g
+    CLEARANCE = 0.001  # m: a block is this much narrower than its columns, so neighbours do not rub
+    DROP_GAP = 0.001  # m: a block appears, at rest, this far above the highest thing under it
+    REST_SPEED, REST_SPIN = 0.005, 0.05  # m/s, rad/s: slower than both counts as still
+    REST_CHECKS = 4  # the pile is at rest when every block is still at 4 checks in a row (2 steps apart)
+    MAX_SIM_STEPS = 720  # 3 s simulated: the most one drop may take
+    TOPPLE_ANGLE = np.radians(10.0)
+    SLIDE_DISTANCE = 0.5  # units
+    RAYS_X = (0.2, 0.5, 0.8)  # where in a column (fraction of its width) the outline is probed
+    RAYS_Y = (-0.3, 0.3)  # units, across the blocks' depth (y from -0.5 to 0.5)
+    NO_EVENTS = {"invalid": False, "fell": 0, "toppled": False, "slid": False, "settled": True,
+                 "sim_steps": 0}  # the step report of a step where nothing was dropped
+
+    def __init__(self, min_blocks=7, max_blocks=10, max_steps=None, render_mode=None):
+        if not 1 <= int(min_blocks) <= int(max_blocks):
+            raise ValueError(f"need 1 <= min_blocks <= max_blocks, not {min_blocks} and {max_blocks}")
+        if max_steps is not None and int(max_steps) < 1:
+            raise ValueError(f"max_steps must be at least 1, not {max_steps}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', not {render_mode!r}")
+        self.min_blocks, self.max_blocks = int(min_blocks), int(max_blocks)
+        self.max_steps = 2 * self.max_blocks if max_steps is None else int(max_steps)
+        self.render_mode = render_mode
+        # no block stands taller than its diagonal, sqrt(3^2 + 3^2 + 1^2) < 4.5 units
+        self.max_height = 4.5 * self.max_blocks
+        high = np.concatenate([np.full(STACK_COLUMNS, self.max_height / self.HEIGHT_SCALE),
+                               np.ones(len(BLOCK_SIZES))])
+        self.observation_space = spaces.Box(0.0, high.astype(np.float32), dtype=np.float32)
+        self.action_space = spaces.MultiDiscrete([len(BLOCK_SIZES), STACK_POSITIONS])
+        self.pool = np.zeros(len(BLOCK_SIZES), dtype=np.int64)  # blocks left of each type
+        self.heights = np.zeros(STACK_COLUMNS)  # the outline, block units
+        self.t = 0
+        self.totals = {"fell": 0, "toppled": 0, "slid": 0}
+        self.blocks = []  # (PyBullet body id, block type) of every block on the table
+        self.asleep = True  # the blocks were put to sleep at rest (see _settle)
+        # vertical rays down each column, from above the tallest possible pile into the table
+        top, bottom = (self.max_height + 1) * STACK_UNIT, -STACK_UNIT / 2
+        probes = [((c + dx) * STACK_UNIT, dy * STACK_UNIT)
+                  for c in range(STACK_COLUMNS) for dx in self.RAYS_X for dy in self.RAYS_Y]
+        self._ray_from = [(x, y, top) for x, y in probes]
+        self._ray_to = [(x, y, bottom) for x, y in probes]
+        self._client = None
+        self._connect()
+
+    # -- the simulation -------------------------------------------------------------------------
+
+    def _connect(self, world=()):
+        """A physics client of its own, with the table and the blocks of ``world`` in it."""
+        import pybullet as p
+
+        self._client = p.connect(p.DIRECT)
+        self._new_world(world)
+
+    def _new_world(self, world):
+        """Start the simulation afresh (``resetSimulation``: a new Bullet world that keeps
+        nothing, not even its contact cache) with the table and the blocks of ``world`` (see
+        :meth:`_world`). Every episode starts this way, so that it depends on its pool and its
+        actions only, and so does every copy (see :meth:`__getstate__`)."""
+        import pybullet as p
+
+        cid = self._client
+        p.resetSimulation(physicsClientId=cid)
+        p.setGravity(0, 0, -9.81, physicsClientId=cid)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=self.TIME_STEP, numSolverIterations=self.SOLVER_ITERATIONS,
+            solverResidualThreshold=self.SOLVER_RESIDUAL, contactBreakingThreshold=self.CONTACT_BREAKING,
+            deterministicOverlappingPairs=1,  # contact pairs in a fixed order: reproducible runs
+            physicsClientId=cid)
+        u = STACK_UNIT
+        # the table: 16 columns wide, 2 units deep, 1 thick, its top at z = 0, from x = 0
+        half = [STACK_COLUMNS * u / 2, u, u / 2]
+        self._table = p.createMultiBody(
+            0, p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid),
+            p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=[0.55, 0.45, 0.35, 1],
+                                physicsClientId=cid),
+            basePosition=[STACK_COLUMNS * u / 2, 0, -u / 2],
+            useMaximalCoordinates=True,  # a plain rigid body: contacts with it are solved ~1.5x faster
+            physicsClientId=cid)
+        p.changeDynamics(self._table, -1, lateralFriction=self.FRICTION, physicsClientId=cid)
+        colours = ([0.90, 0.30, 0.25, 1], [0.95, 0.70, 0.20, 1], [0.30, 0.65, 0.35, 1], [0.25, 0.45, 0.85, 1])
+        self._shapes = []  # (collision, visual) shape of each block type
+        for (w, h), colour in zip(BLOCK_SIZES, colours):
+            half = [w * u / 2 - self.CLEARANCE / 2, u / 2, h * u / 2]
+            collision = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
+            visual = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=colour, physicsClientId=cid)
+            self._shapes.append((collision, visual))
+        self.blocks = []
+        for kind, position, orientation, linear, angular in world:
+            body = self._add_block(kind, position, orientation)
+            p.resetBaseVelocity(body, linear, angular, physicsClientId=cid)
+        if self.asleep:
+            for body, _ in self.blocks:
+                p.changeDynamics(body, -1, activationState=p.ACTIVATION_STATE_SLEEP, physicsClientId=cid)
+
+    def _add_block(self, block_type, position, orientation=(0.0, 0.0, 0.0, 1.0)):
+        import pybullet as p
+
+        (w, h), (collision, visual) = BLOCK_SIZES[block_type], self._shapes[block_type]
+        body = p.createMultiBody(self.DENSITY * w * h * STACK_UNIT ** 3, collision, visual,
+                                 basePosition=position, baseOrientation=orientation,
+                                 useMaximalCoordinates=True, physicsClientId=self._client)
+        # sleepThreshold 0 turns off Bullet's own sleeping, which freezes a body that has moved
+        # slower than its threshold for 2 s (measured: a block sliding at 5 cm/s stopped dead).
+        # Blocks sleep only when _settle has found the whole pile at rest.
+        p.changeDynamics(body, -1, lateralFriction=self.FRICTION, sleepThreshold=0,
+                         physicsClientId=self._client)
+        self.blocks.append((body, block_type))
+        return body
+
+    def _drop(self, block_type, columns):
+        """Put a block of ``block_type`` at rest just above whatever lies under ``columns``;
+        returns its body and its position."""
+        import pybullet as p
+
+        u = STACK_UNIT
+        left, right = columns[0] * u, (columns[-1] + 1) * u
+        # the highest point under it: the top of every block whose bounding box reaches over
+        # these columns (bounding boxes, not the outline, so a tilted block's corner is seen)
+        floor = 0.0
+        for body, _ in self.blocks:
+            low, high = p.getAABB(body, physicsClientId=self._client)
+            if low[0] < right and high[0] > left:
+                floor = max(floor, high[2])
+        position = [(left + right) / 2, 0.0, floor + self.DROP_GAP + BLOCK_SIZES[block_type][1] * u / 2]
+        return self._add_block(block_type, position), position
+
+    def _settle(self):
+        """Step the simulation until every block is still (``REST_CHECKS`` checks in a row) or
+        ``MAX_SIM_STEPS`` have passed, removing the blocks that fall off the table. Returns
+        ``(steps, settled, fell)``. A pile at rest is put to sleep: sleeping blocks cost nothing
+        until a moving block touches them, which wakes them (Bullet's islands)."""
+        import pybullet as p
+
+        cid, quiet, fell = self._client, 0, 0
+        for step in range(1, self.MAX_SIM_STEPS + 1):
+            p.stepSimulation(physicsClientId=cid)
+            if step % 2:
+                continue
+            for body, kind in list(self.blocks):
+                if p.getAABB(body, physicsClientId=cid)[1][2] < 0.0:  # wholly below the table top: off it
+                    p.removeBody(body, physicsClientId=cid)
+                    self.blocks.remove((body, kind))
+                    fell += 1
+            still = True
+            for body, _ in self.blocks:
+                v, w = p.getBaseVelocity(body, physicsClientId=cid)
+                # squared speeds in plain Python: numpy is slower on 3-tuples
+                speed2, spin2 = sum(x * x for x in v), sum(x * x for x in w)
+                if speed2 >= self.REST_SPEED ** 2 or spin2 >= self.REST_SPIN ** 2:
+                    still = False
+                    break
+            quiet = quiet + 1 if still else 0
+            if quiet == self.REST_CHECKS:
+                for body, _ in self.blocks:
+                    p.changeDynamics(body, -1, activationState=p.ACTIVATION_STATE_SLEEP, physicsClientId=cid)
+                self.asleep = True
+                return step, True, fell
+        self.asleep = False
+        return self.MAX_SIM_STEPS, False, fell
+
+    def _outline(self):
+        """The pile's outline, block units: in each column the highest of its rays' hits,
+        snapped to tenths, so that solver noise does not change a bumpiness. (Resting blocks
+        sink into each other by up to 0.003 units a layer: a tower of 10 reads its height.)"""
+        import pybullet as p
+
+        hits = p.rayTestBatch(self._ray_from, self._ray_to, physicsClientId=self._client)
+        z = np.array([hit[3][2] if hit[0] >= 0 else 0.0 for hit in hits])
+        heights = z.reshape(STACK_COLUMNS, -1).max(axis=1) / STACK_UNIT
+        # + 0.0 turns the -0.0 that rounding can give into 0.0
+        return np.clip(np.round(heights, 1), 0.0, self.max_height) + 0.0
+
+    # -- the gymnasium interface ----------------------------------------------------------------
+
+    def _obs(self):
+        obs = np.concatenate([self.heights / self.HEIGHT_SCALE, self.pool / self.max_blocks])
+        return obs.astype(np.float32)
+
+    def _info(self, **step_report):
+        type_mask = (self.pool > 0).astype(np.int8)
+        return {"heights": self.heights.copy(), "pool": self.pool.copy(),
+                "action_mask": (type_mask, np.ones(STACK_POSITIONS, dtype=np.int8)),
+                **step_report, **{f"{name}_total": count for name, count in self.totals.items()}}
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        pool = (options or {}).get("pool")
+        if pool is None:
+            size = self.np_random.integers(self.min_blocks, self.max_blocks + 1)
+            pool = self.np_random.integers(0, len(BLOCK_SIZES), size)
+        pool = np.asarray(pool, dtype=np.int64)
+        if (pool.ndim != 1 or not 1 <= len(pool) <= self.max_blocks
+                or pool.min() < 0 or pool.max() >= len(BLOCK_SIZES)):
+            raise ValueError(f"the pool must be 1 to {self.max_blocks} block types in 0..3, "
+                             f"not {pool.tolist()}")
+        self.pool = np.bincount(pool, minlength=len(BLOCK_SIZES))
+        if self._client is None:  # closed: start a new client
+            self._connect()
+        else:
+            self._new_world([])
+        self.heights = self._outline()
+        self.t = 0
+        self.totals = dict.fromkeys(self.totals, 0)
+        return self._obs(), self._info(**self.NO_EVENTS)
+
+    def step(self, action):
+        import pybullet as p
+
+        action = np.asarray(action, dtype=np.int64)
+        if action.shape != (2,) or not (0 <= action[0] < len(BLOCK_SIZES)
+                                        and 0 <= action[1] < STACK_POSITIONS):
+            raise ValueError(f"action must be (type in 0..3, position in 0..13), not {action.tolist()}")
+        block_type, position = int(action[0]), int(action[1])
+        self.t += 1
+        report = dict(self.NO_EVENTS)
+        if self.pool[block_type] == 0:
+            reward = self.INVALID_REWARD  # nothing is placed, the pool stays as it is
+            report["invalid"] = True
+        else:
+            self.pool[block_type] -= 1
+            columns = block_columns(block_type, position)
+            body, start = self._drop(block_type, columns)
+            report["sim_steps"], report["settled"], report["fell"] = self._settle()
+            if any(b == body for b, _ in self.blocks):
+                end, orientation = p.getBasePositionAndOrientation(body, physicsClientId=self._client)
+                x, y = orientation[0], orientation[1]
+                # the tilt of the block's vertical axis: R[2, 2] = 1 - 2 (x^2 + y^2)
+                tilt = np.arccos(np.clip(1 - 2 * (x * x + y * y), -1, 1))
+                report["toppled"] = bool(tilt > self.TOPPLE_ANGLE)
+                moved = np.hypot(end[0] - start[0], end[1] - start[1])
+                report["slid"] = bool(moved > self.SLIDE_DISTANCE * STACK_UNIT)
+            for name in self.totals:
+                self.totals[name] += int(report[name])
+            before, self.heights = self.heights, self._outline()
+            reward = stack_reward(before, self.heights, columns)
+        terminated = not self.pool.any()
+        truncated = not terminated and self.t >= self.max_steps
+        info = self._info(**report)
+        if terminated or truncated:
+            # the paper's two measures of a pile (§V-B), as the training loop reads them, and
+            # the blocks that fell off: a low pile with blocks on the floor is no achievement
+            info["episode_metrics"] = {"height": float(self.heights.max()),
+                                       "bumpiness": bumpiness(self.heights),
+                                       "fell": float(self.totals["fell"])}
+        return self._obs(), float(reward), terminated, truncated, info
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        import pybullet as p
+
+        cid, width, height = self._client, 400, 240
+        # from 3 m in front (nearly orthographic), 0.6 m high and 1 m across: the whole table
+        # and 11 units of pile above it
+        target = [STACK_COLUMNS * STACK_UNIT / 2, 0.0, 0.24]
+        view = p.computeViewMatrix([target[0], -3.0, target[2]], target, [0, 0, 1], physicsClientId=cid)
+        fov = np.degrees(2 * np.arctan(0.3 / 3.0))
+        projection = p.computeProjectionMatrixFOV(fov, width / height, 0.1, 10.0, physicsClientId=cid)
+        image = p.getCameraImage(width, height, view, projection, renderer=p.ER_TINY_RENDERER,
+                                 physicsClientId=cid)[2]
+        return np.reshape(image, (height, width, 4))[:, :, :3].astype(np.uint8)
+
+    def close(self):
+        if self._client is not None:
+            import pybullet as p
+
+            p.disconnect(physicsClientId=self._client)
+            self._client, self.blocks = None, []
+
+    def __del__(self):
+        # an env that is dropped without close() should not keep its physics client
+        try:
+            self.close()
+        except Exception:  # at interpreter exit pybullet may already be gone
+            pass
+
+    # -- pickling (checkpoints, copy.deepcopy) --------------------------------------------------
+
+    def _world(self):
+        """The blocks as plain numbers: (type, position, orientation, linear and angular velocity)."""
+        import pybullet as p
+
+        cid = self._client
+        return [(kind, *p.getBasePositionAndOrientation(body, physicsClientId=cid),
+                 *p.getBaseVelocity(body, physicsClientId=cid)) for body, kind in self.blocks]
+
+    def __getstate__(self):
+        """Everything but the physics client, and the blocks as plain numbers (:meth:`_world`).
+
+        A world rebuilt from positions and velocities lacks what Bullet keeps from step to step
+        (contact points and their impulses, the broadphase's pair cache), and a drop onto the
+        pile can go differently without it: measured, a third of the steps after a restore
+        gave another outline. So pickling also restarts this env's own simulation from the
+        same numbers, as :meth:`__setstate__` builds the copy's; the original and its copies
+        then continue identically (tested). The env's RNG, pool and counters are pickled as they are.
+        """
+        world = []
+        if self._client is not None:
+            world = self._world()
+            self._new_world(world)
+        client_side = ("_client", "_table", "_shapes", "blocks")  # PyBullet ids, meaningless elsewhere
+        state = {k: v for k, v in self.__dict__.items() if k not in client_side}
+        state["world"] = world
+        return state
+
+    def __setstate__(self, state):
+        """A new physics client holding the saved blocks."""
+        state = dict(state)
+        world = state.pop("world")
+        self.__dict__.update(state)
+        self._connect(world)
+
+
+gym.register(id="man/Stack-v0", entry_point="envs:StackEnv")
