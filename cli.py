@@ -21,6 +21,7 @@ import math
 import os
 import platform
 import signal
+import statistics
 import sys
 import time
 from collections import deque
@@ -509,6 +510,66 @@ def eval_run(
         "run folder": str(run_dir), **evaluation_rows(evaluation, config.eval_epsilon),
         **({"images": f"{episodes} PNG in {images}"} if save_images else {}),
     }))
+
+
+# ---------------------------------------------------------------------------------------------
+# man report
+# ---------------------------------------------------------------------------------------------
+
+PAPER_STEPS = 10_000_000  # agent steps of the paper's MAN runs (Table I's note)
+
+
+@app.command()
+def report(
+    run_dirs: list[Path] = typer.Argument(..., help="Run folders of 'man train atari'."),
+    csv_out: Path = typer.Option(None, "--csv", help="Also write the table as CSV."),
+):
+    """Table I: our human-normalised Atari scores beside the paper's DQN, DDQN and MAN."""
+    ours: dict[tuple[str, str], list[tuple[float, int]]] = {}  # (game, agent) -> (score, steps) per run
+    for run_dir in run_dirs:
+        if not (run_dir / "config.json").is_file() or not (run_dir / "summary.json").is_file():
+            fail(f"{run_dir} is not a finished run folder (no config.json or summary.json)")
+        record = json.loads((run_dir / "config.json").read_text())
+        summary = json.loads((run_dir / "summary.json").read_text())
+        game = record.get("env_kwargs", {}).get("game")
+        if record.get("env") != "atari" or game not in envs.ATARI_SCORES:
+            fail(f"{run_dir} is not a run of one of Table I's games ('man train atari --game NAME')")
+        ours.setdefault((game, record["agent"]), []).append((summary["mean_normalized_score"], summary["steps"]))
+    agents = [agent for agent in man.AGENTS if any(a == agent for _, a in ours)]
+    games = [game for game in envs.ATARI_SCORES if any(g == game for g, _ in ours)]
+    columns = [f"paper {name.upper()}" for name in ("dqn", "ddqn", "man")] + [f"ours {agent.upper()}" for agent in agents]
+    cells = {game: [envs.PAPER_TABLE_I[game][name] for name in ("dqn", "ddqn", "man")] for game in games}
+    steps = {}
+    for game in games:
+        for agent in agents:
+            runs = ours.get((game, agent), [])
+            cells[game].append(100 * sum(s for s, _ in runs) / len(runs) if runs else math.nan)
+            steps[game, agent] = sorted({n for _, n in runs})
+    table = Table(title="Table I: human-normalised score, % (no-op starts; paper: DQN/DDQN 50M, MAN 10M agent steps)",
+                  title_justify="left")
+    table.add_column("game", style="bold")
+    for column in columns:
+        table.add_column(column, justify="right")
+    table.add_column("our agent steps")
+    rows = []
+    for game in games:
+        labels = [f"{agent}: {', '.join(f'{n:,}' for n in steps[game, agent])}" + (" (short run)" if steps[game, agent] and max(steps[game, agent]) < PAPER_STEPS else "")
+                  for agent in agents if steps[game, agent]]
+        rows.append([game, *cells[game], "; ".join(labels)])
+    for name, reduce in (("mean", statistics.mean), ("median", statistics.median)):
+        values = [reduce([cells[g][i] for g in games if not math.isnan(cells[g][i])] or [math.nan]) for i in range(len(columns))]
+        rows.append([f"{name} ({len(games)} games)", *values, ""])
+    for row in rows:
+        table.add_row(row[0], *(f"{v:.1f}" if not math.isnan(v) else "–" for v in row[1:-1]), row[-1])
+    console.print(table)
+    console.print(f"paper, all 12 games: mean DQN {envs.PAPER_TABLE_I_MEAN['dqn']} %, DDQN {envs.PAPER_TABLE_I_MEAN['ddqn']} %, "
+                  f"MAN {envs.PAPER_TABLE_I_MEAN['man']} %; median {envs.PAPER_TABLE_I_MEDIAN['dqn']} / "
+                  f"{envs.PAPER_TABLE_I_MEDIAN['ddqn']} / {envs.PAPER_TABLE_I_MEDIAN['man']} %")
+    if csv_out is not None:
+        with open(csv_out, "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(["game", *columns, "our_agent_steps"])
+            writer.writerows(rows)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -5,6 +5,9 @@ Importing this module registers them with gymnasium:
 - ``man/Maze-v0``: the N-dimensional maze of Section V-A (:class:`MazeEnv`).
 - ``man/Stack-v0``: block stacking of Section V-B, simulated with PyBullet (:class:`StackEnv`;
   pybullet is imported only when a StackEnv is made).
+- ``man/Atari-v0``: any ALE game with the joystick x fire factorisation and the DeepMind
+  preprocessing of Section V-C (:func:`make_atari`; ale-py and opencv are imported only there),
+  and the human-normalised scores of Table I.
 
 ``ENVS`` maps the short names that ``man train`` takes to these ids.
 """
@@ -15,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-ENVS = {"maze": "man/Maze-v0", "stack": "man/Stack-v0"}
+ENVS = {"maze": "man/Maze-v0", "stack": "man/Stack-v0", "atari": "man/Atari-v0"}
 
 
 class MazeEnv(gym.Env):
@@ -554,3 +557,260 @@ class StackEnv(gym.Env):
 
 
 gym.register(id="man/Stack-v0", entry_point="envs:StackEnv")
+
+
+# ---------------------------------------------------------------------------------------------
+# Atari (Section V-C): human-normalised scores (Table I)
+# ---------------------------------------------------------------------------------------------
+
+# (random, human) scores of Mnih et al. 2015 (Nature, Extended Data Table 2), which van Hasselt
+# et al. 2016 and the paper's Table I normalise with (FACTS §3). Later papers use another
+# human set (the "Atari-57" one, e.g. Boxing 12.1): do not mix the two.
+ATARI_SCORES = {
+    "Boxing": (0.1, 4.3),
+    "ChopperCommand": (811.0, 9881.8),
+    "FishingDerby": (-91.7, 5.5),
+    "Frostbite": (65.2, 4334.7),
+    "Hero": (1027.0, 25762.5),
+    "IceHockey": (-11.2, 0.9),
+    "Jamesbond": (29.0, 406.7),
+    "Krull": (1598.0, 2394.6),
+    "PrivateEye": (24.9, 69571.3),
+    "Robotank": (2.2, 11.9),
+    "Seaquest": (68.4, 20181.8),
+    "Tennis": (-23.8, -8.9),
+}
+ATARI_GAMES = tuple(ATARI_SCORES)  # the 12 games of Table I
+
+# Table I, "Normalized results for the no-op evaluation condition", in percent. DQN and DDQN
+# are van Hasselt et al.'s 2016 (50M agent steps); MAN is the paper's own (its note says 10M
+# steps, its text says 100M).
+PAPER_TABLE_I = {
+    "Boxing": {"dqn": 1707.86, "ddqn": 1942.86, "man": 2239.29},
+    "ChopperCommand": {"dqn": 64.78, "ddqn": 42.36, "man": 72.88},
+    "FishingDerby": {"dqn": 95.16, "ddqn": 115.23, "man": 111.11},
+    "Frostbite": {"dqn": 6.16, "ddqn": 4.13, "man": 179.67},
+    "Hero": {"dqn": 76.5, "ddqn": 78.15, "man": 79.6},
+    "IceHockey": {"dqn": 79.34, "ddqn": 72.73, "man": 54.55},
+    "Jamesbond": {"dqn": 145.00, "ddqn": 108.29, "man": 145.88},
+    "Krull": {"dqn": 277.01, "ddqn": 350.08, "man": 989.58},
+    "PrivateEye": {"dqn": 2.53, "ddqn": 0.93, "man": 0.11},
+    "Robotank": {"dqn": 508.97, "ddqn": 458.76, "man": 581.96},
+    "Seaquest": {"dqn": 25.94, "ddqn": 39.41, "man": 55.59},
+    "Tennis": {"dqn": 143.15, "ddqn": 171.14, "man": 265.77},
+}
+# Table I's last two rows, in percent: the mean and the median over the 12 games.
+PAPER_TABLE_I_MEAN = {"dqn": 261.0, "ddqn": 282.0, "man": 397.7}
+PAPER_TABLE_I_MEDIAN = {"dqn": 87.3, "ddqn": 93.2, "man": 128.5}
+
+
+def normalized_score(game, score):
+    r"""Human-normalised score (Section V-C) as a fraction, 1.0 = human level:
+
+    .. math:: \frac{\mathrm{score} - \mathrm{score}_{random}}{\mathrm{score}_{human} - \mathrm{score}_{random}}
+
+    ``game``: a key of :data:`ATARI_SCORES`. Table I lists this times 100.
+    """
+    if game not in ATARI_SCORES:
+        raise ValueError(f"no random and human scores for {game!r}; there are: {', '.join(ATARI_SCORES)}")
+    random, human = ATARI_SCORES[game]
+    return (float(score) - random) / (human - random)
+
+
+# ---------------------------------------------------------------------------------------------
+# The action factorisation: joystick, then fire
+# ---------------------------------------------------------------------------------------------
+
+JOYSTICK = ("none", "UP", "RIGHT", "LEFT", "DOWN", "UPRIGHT", "UPLEFT", "DOWNRIGHT", "DOWNLEFT")
+
+
+class JoystickFire(gym.ActionWrapper):
+    """The paper's two sub-actions (Section V-C): a^1 = joystick (9), a^2 = fire (2).
+
+    Action space ``MultiDiscrete([9, 2])``; the joystick directions are :data:`JOYSTICK`, fire
+    is off (0) or on (1). The wrapped env must have ALE's full 18-action set
+    (``full_action_space=True``), in which the 18 actions come in exactly this order: NOOP,
+    FIRE, the 8 directions, then the 8 directions with fire.
+    """
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.action_space = spaces.MultiDiscrete([len(JOYSTICK), 2])
+
+    def action(self, action):
+        """``(joystick d, fire f)`` -> ALE index (the authors' mapping, FACTS §2):
+        ``0 if d == 0 else d + 1`` without fire, ``1 if d == 0 else d + 9`` with fire."""
+        d, f = (int(a_k) for a_k in np.asarray(action))
+        if f == 0:
+            return 0 if d == 0 else d + 1
+        return 1 if d == 0 else d + 9
+
+
+# ---------------------------------------------------------------------------------------------
+# Preprocessing pieces that gymnasium does not have
+# ---------------------------------------------------------------------------------------------
+
+
+class GameScore(gym.Wrapper):
+    """Adds ``info["episode_metrics"] = {"score": ..., "normalized_score": ...}`` at the step
+    that ends a game (the normalised score only for the games of :data:`ATARI_SCORES`).
+
+    The score is the game's own, unclipped, over all its lives. The wrapper sits below the
+    life-loss terminal and the reward clipping, so it sees whole games and raw rewards;
+    "ends a game" means the emulator's game over or its time limit.
+    """
+
+    def __init__(self, env, game):
+        super().__init__(env)
+        self.game, self.score = game, 0.0
+        names = ("score", "normalized_score") if game in ATARI_SCORES else ("score",)
+        self.metadata = {**env.metadata, "episode_metrics": names}  # what the training loop logs
+
+    def reset(self, *, seed=None, options=None):
+        self.score = 0.0
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.score += float(reward)
+        if terminated or truncated:
+            metrics = {"score": self.score}
+            if self.game in ATARI_SCORES:
+                metrics["normalized_score"] = normalized_score(self.game, self.score)
+            info = {**info, "episode_metrics": metrics}
+        return obs, reward, terminated, truncated, info
+
+
+class LifeLossTerminal(gym.Wrapper):
+    """Training only: losing a life ends the episode, not the game (Mnih et al. 2015).
+
+    ``step`` reports ``terminated`` when the life counter drops; the next ``reset`` then goes
+    on with the same game (one no-op step, whose reward the agent does not see) and resets
+    the emulator only after a real game over or the time limit, or when given a seed.
+    gymnasium's ``AtariPreprocessing(terminal_on_life_loss=True)`` restarts the game at
+    every lost life instead, so an agent there never plays past its first life (and so does
+    ``ale_py.AtariVectorEnv(episodic_life=True)``, measured with ale-py 0.12.1).
+
+    If the no-op step itself ends the game (both at once, hardly ever) the game restarts and
+    that game's ``episode_metrics`` are lost.
+    """
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.lives, self.game_over = 0, True
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.game_over = terminated or truncated
+        lives = self.env.unwrapped.ale.lives()
+        terminated = terminated or lives < self.lives
+        self.lives = lives
+        return obs, reward, terminated, truncated, info
+
+    def reset(self, *, seed=None, options=None):
+        if self.game_over or seed is not None:
+            obs, info = self.env.reset(seed=seed, options=options)
+        else:  # a life was lost: the game goes on
+            obs, _, terminated, truncated, info = self.env.step(0)  # ALE action 0 is NOOP
+            if terminated or truncated:
+                obs, info = self.env.reset()
+        self.game_over = False
+        self.lives = self.env.unwrapped.ale.lives()
+        return obs, info
+
+
+class ClipReward(gym.RewardWrapper):
+    """Training only: rewards clipped to [-1, 1] (Mnih et al. 2015).
+
+    gymnasium's ``ClipReward`` does the same with a lambda inside, which does not pickle.
+    """
+
+    def reward(self, reward):
+        return float(np.clip(reward, -1.0, 1.0))
+
+
+class EmulatorState(gym.Wrapper):
+    """Carries the emulator's state through ``pickle`` and ``copy.deepcopy``.
+
+    ale-py's ``AtariEnv`` pickles by its constructor arguments only (gymnasium's EzPickle):
+    unpickled, it is a fresh emulator at power-on, not the game the env was in. This wrapper,
+    directly around the ``AtariEnv``, also saves the emulator (``cloneState(include_rng=True)``:
+    RAM, CPU, frame counters and the ALE's RNG) and the env's Python attributes (its
+    ``np_random``, which draws the no-op starts, and its ``spec``), and puts them back into
+    the fresh ``AtariEnv`` when unpickled. The wrappers above pickle as plain objects (the
+    frame stack, the max-pool buffers, the counters), so a restored env continues exactly.
+    """
+
+    def __getstate__(self):
+        atari = self.env
+        state = dict(self.__dict__)
+        state["emulator"] = atari.ale.cloneState(include_rng=True)  # an ALEState pickles
+        state["atari_attributes"] = {name: value for name, value in vars(atari).items() if name != "ale"}
+        return state
+
+    def __setstate__(self, state):
+        emulator, attributes = state.pop("emulator"), state.pop("atari_attributes")
+        self.__dict__.update(state)  # self.env: a fresh AtariEnv, made from its arguments
+        vars(self.env).update(attributes)
+        self.env.ale.restoreState(emulator)
+
+
+# ---------------------------------------------------------------------------------------------
+# The factory and its gymnasium id
+# ---------------------------------------------------------------------------------------------
+
+
+def atari_game_names() -> dict[str, str]:
+    """Every ALE game: ``{CamelCase name as in "ALE/Boxing-v5": ROM id}``. Loads ale_py."""
+    from ale_py import roms
+    from ale_py.registration import rom_id_to_name
+
+    return {rom_id_to_name(rom): rom for rom in roms.get_all_rom_ids()}
+
+
+def make_atari(game="Boxing", training=True, noop_max=30, max_episode_frames=108_000, render_mode=None):
+    """An Atari game as the paper's agents see it (Section V-C): ``man/Atari-v0``.
+
+    - Observation: the last 4 preprocessed frames, ``(4, 84, 84)`` uint8, oldest first. At a
+      reset (in training also at the start of each life) the stack is padded with copies of
+      the first frame (gymnasium's ``FrameStackObservation`` default).
+    - Action: ``MultiDiscrete([9, 2])``, joystick then fire (:class:`JoystickFire`).
+    - The DeepMind preprocessing (Mnih et al. 2015; van Hasselt et al. 2016), by gymnasium's
+      ``AtariPreprocessing``: each action repeated for 4 frames, the observation the
+      pixel-wise max of the last two, in grayscale, resized to 84x84 (``cv2.INTER_AREA``); up
+      to ``noop_max`` no-op frames at a reset (1 to 30, uniform, from the env's seeded RNG);
+      no sticky actions; the full 18-action set.
+    - ``training=True``: rewards clipped to [-1, 1] and a lost life reported as ``terminated``
+      without restarting the game (:class:`LifeLossTerminal`). ``training=False``, the
+      evaluation env: raw rewards, one episode per game, all lives.
+    - At the step that ends a game (game over or ``max_episode_frames`` emulator frames, ALE
+      v5's 30 minutes), ``info["episode_metrics"] = {"score": unclipped game score}``, in both.
+    - It pickles and deep-copies with its whole state (:class:`EmulatorState`).
+
+    ``game``: a Table I game (:data:`ATARI_GAMES`) or any ALE game, named as in
+    ``"ALE/Boxing-v5"``. Needs ale-py and opencv-python-headless, imported only here.
+    """
+    names = atari_game_names()  # imports ale_py
+    if game not in names:
+        raise ValueError(f"unknown Atari game {game!r}; choose one of {', '.join(sorted(names))}")
+    if int(noop_max) < 0:
+        raise ValueError(f"noop_max must be at least 0, not {noop_max}")
+    from ale_py.env import AtariEnv
+
+    # frameskip 1: AtariPreprocessing repeats the action itself, to max-pool the last two frames.
+    # It reads the screens from the emulator; obs_type grayscale only makes the AtariEnv's own
+    # observation, which it drops, cheaper than RGB (7% more steps/s).
+    env = AtariEnv(names[game], obs_type="grayscale", frameskip=1, repeat_action_probability=0.0,
+                   full_action_space=True, max_num_frames_per_episode=max_episode_frames,
+                   render_mode=render_mode)
+    env = EmulatorState(env)
+    env = gym.wrappers.AtariPreprocessing(env, noop_max=int(noop_max), frame_skip=4, screen_size=84)
+    env = GameScore(env, game)
+    if training:
+        env = LifeLossTerminal(env)
+        env = ClipReward(env)
+    env = gym.wrappers.FrameStackObservation(env, 4)
+    return JoystickFire(env)
+
+
+gym.register(id="man/Atari-v0", entry_point="envs:make_atari")

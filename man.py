@@ -459,7 +459,7 @@ class Agent:
         net = self.q_online
         s = torch.as_tensor(np.asarray(obs), device=self.device)[None]  # (1, *obs_shape)
         valid = None if mask is None else self.valid(torch.as_tensor(mask, device=self.device)[None])
-        phi = net.encode(s)  # (n, 1, F)
+        phi = None  # (n, 1, F), computed at the first greedy choice: a CNN costs milliseconds
         u = torch.zeros((1, net.width), device=self.device)  # the codes still empty
         a = []
         for k, K in enumerate(self.nvec):
@@ -469,6 +469,7 @@ class Agent:
                 else:  # uniformly among the valid ones
                     a.append(int(self.rng.choice(np.flatnonzero(valid[k, 0, :K].cpu().numpy()))))
             else:
+                phi = net.encode(s) if phi is None else phi
                 u[:, : net.features] = phi[k]
                 q_k = net.level(k, u)  # (1, K)
                 if valid is not None:
@@ -647,6 +648,131 @@ class ReplayBuffer:
         self.pos, self.size = state["pos"], state["size"]
 
 
+class FrameReplayBuffer:
+    """Uniform experience replay for frame-stack observations that stores each frame once.
+
+    The interface of :class:`ReplayBuffer`, for observations that are stacks of the last k
+    frames (``obs_shape = (k, H, W)``, uint8). Stored as stacks, one 1M-transition Atari
+    replay (Section V-C) would take 56 GB, the same frames 8 times over (4 in each stack, in
+    both s and s'). Here every transition stores one new frame, the newest one of s', and the
+    *frame numbers* (a running count of the frames written) that make up s; s' is s without
+    its oldest frame plus the new one. Frames live in a ring of ``capacity + k`` slots,
+    frame number f in slot ``f mod (capacity + k)``.
+
+    A new episode (or any ``s`` that is not the previous ``s'``) is found by comparing ``s``
+    with the previous ``s'``, content not identity: a resumed run hands in a copy. Then s's
+    frames are written too, a frame equal to the one before it once only (the reset padding
+    of ``FrameStackObservation``, which repeats the first frame, costs one frame). So every
+    stack read back is exactly the one the env gave, frame for frame, and never mixes two
+    episodes; the frame numbers of consecutive transitions just do not chain there.
+
+    The frame ring wraps around: a transition whose oldest frame has been overwritten can no
+    longer be read back and leaves the sampleable set. The sampleable transitions are always
+    the newest ``size`` ones; each episode start held in the buffer costs one slot of the
+    ring (with reset padding), so a full buffer holds ``capacity`` less about one transition
+    per episode it spans (under 1% for Atari lives of 100 steps and more).
+    """
+
+    def __init__(self, capacity, obs_shape=(4, 84, 84), n=2):
+        if int(capacity) < 1:
+            raise ValueError(f"capacity must be at least 1, not {capacity}")
+        self.k, *frame_shape = (int(d) for d in obs_shape)
+        self.capacity = int(capacity)
+        # np.zeros is lazy on Linux: untouched pages of a 1M-transition buffer take no memory
+        self.frames = np.zeros((self.capacity + self.k, *frame_shape), np.uint8)
+        self.s_frames = np.zeros((self.capacity, self.k), np.int64)  # frame numbers of s, oldest first
+        self.next_frame = np.zeros(self.capacity, np.int64)  # frame number of the newest frame of s'
+        self.a = np.zeros((self.capacity, n), np.int64)
+        self.r = np.zeros(self.capacity, np.float32)
+        self.terminated = np.zeros(self.capacity, np.float32)
+        self.added = self.frames_added = self.size = 0  # transitions and frames written, sampleable
+        self.last = None  # frame numbers of the previous s'
+
+    ARRAYS = ("frames", "s_frames", "next_frame", "a", "r", "terminated")
+
+    @property
+    def pos(self):
+        """Where the next transition goes."""
+        return self.added % self.capacity
+
+    @property
+    def bytes_per_transition(self):
+        """Bytes held per transition of capacity, all arrays (about one frame, 7,120 for Atari)."""
+        return sum(getattr(self, name).nbytes for name in self.ARRAYS) / self.capacity
+
+    def stacks(self, numbers):
+        """The frames of frame numbers ``numbers``: (..., k) -> (..., k, H, W)."""
+        return self.frames[numbers % len(self.frames)]
+
+    def _write(self, frame) -> int:
+        self.frames[self.frames_added % len(self.frames)] = frame
+        self.frames_added += 1
+        return self.frames_added - 1
+
+    def _write_stack(self, stack) -> np.ndarray:
+        numbers = [self._write(stack[0])]
+        for j in range(1, self.k):
+            same = np.array_equal(stack[j], stack[j - 1])  # reset padding: one frame, repeated
+            numbers.append(numbers[-1] if same else self._write(stack[j]))
+        return np.array(numbers)
+
+    def add(self, s, a, r, s_next, terminated, mask=None, mask_next=None):
+        if mask is not None or mask_next is not None:
+            raise ValueError("action masks are not supported with frame observations")
+        s, s_next = np.asarray(s), np.asarray(s_next)
+        if not np.array_equal(s_next[:-1], s[1:]):
+            raise ValueError("s_next must be s shifted by one frame, as a frame stack gives it")
+        if self.last is not None and np.array_equal(s, self.stacks(self.last)):
+            s_numbers = self.last  # s is the previous s': its frames are stored already
+        else:  # a new episode
+            s_numbers = self._write_stack(s)
+        next_number = self._write(s_next[-1])
+        i = self.pos
+        self.s_frames[i], self.next_frame[i], self.a[i], self.r[i], self.terminated[i] = (
+            s_numbers, next_number, a, r, terminated)
+        self.last = np.append(s_numbers[1:], next_number)
+        self.added += 1
+        self.size = min(self.size + 1, self.capacity)
+        # the oldest transitions whose oldest frame the ring has overwritten leave the sample;
+        # the newest always stays (it needs k + 1 frames at most, the ring has capacity + k)
+        oldest_kept = self.frames_added - len(self.frames)
+        while self.s_frames[(self.pos - self.size) % self.capacity, 0] < oldest_kept:
+            self.size -= 1
+
+    def sample(self, batch_size, rng) -> Batch:
+        age = rng.integers(self.size, size=batch_size)  # 0 = the newest transition
+        i = (self.pos - 1 - age) % self.capacity
+        s_numbers = self.s_frames[i]  # (B, k)
+        next_numbers = np.concatenate([s_numbers[:, 1:], self.next_frame[i, None]], axis=1)  # (B, k)
+        return Batch(self.stacks(s_numbers), self.a[i], self.r[i], self.stacks(next_numbers),
+                     self.terminated[i])
+
+    def state_dict(self) -> dict:
+        """The filled part of the buffer: tensors and ints (``load_state_dict`` reads it).
+
+        The tensors share memory with the buffer, as in torch's ``state_dict``: a copy of a
+        full 1M-transition buffer would be another 7 GB. Save them before the next ``add``.
+        """
+        stored = min(self.added, self.capacity)
+        state = {name: torch.from_numpy(getattr(self, name)[:stored]) for name in self.ARRAYS if name != "frames"}
+        state["frames"] = torch.from_numpy(self.frames[: min(self.frames_added, len(self.frames))])
+        last = np.full(self.k, -1, np.int64) if self.last is None else self.last.copy()
+        return {**state, "capacity": self.capacity, "added": self.added, "frames_added": self.frames_added,
+                "size": self.size, "last": torch.from_numpy(last)}
+
+    def load_state_dict(self, state: dict):
+        if state["capacity"] != self.capacity:
+            raise ValueError(f"the saved buffer has capacity {state['capacity']}, this one {self.capacity}")
+        for name in self.ARRAYS:
+            array, saved = getattr(self, name), state[name].numpy()
+            if saved.shape[1:] != array.shape[1:]:
+                raise ValueError(f"the saved {name} are {saved.shape[1:]}, this buffer's {array.shape[1:]}")
+            array[: len(saved)] = saved
+        self.added, self.frames_added, self.size = int(state["added"]), int(state["frames_added"]), int(state["size"])
+        last = state["last"].numpy()
+        self.last = None if last[0] < 0 else last.copy()
+
+
 @dataclass
 class Config:
     """Every setting of a run. Defaults follow the paper (Section V-A) except where noted."""
@@ -723,11 +849,12 @@ class Config:
         512-unit layer, Adam 6.25e-5 (ε 1.5e-4), 10M agent steps, replay 1M, learning from 50k,
         one update every 4 agent steps, a hard target copy every 10k agent steps (2,500
         updates), ε 1 → 0.1 over 1M agent steps; evaluation at ε = 0.05. Huber loss: the
-        DQN papers' error clipping."""
+        DQN papers' error clipping. Checkpoints every 250k steps: each holds the replay memory,
+        about 7 KB per transition."""
         return cls(**{"steps": 10_000_000, "hidden": (512,), "lr": 6.25e-5, "adam_eps": 1.5e-4,
                       "buffer_size": 1_000_000, "learning_starts": 50_000, "train_every": 4,
                       "target_update_every": 2_500, "eps_decay_steps": 1_000_000, "eval_every": 250_000,
-                      "eval_episodes": 10, "eval_epsilon": 0.05, **overrides})
+                      "eval_episodes": 10, "eval_epsilon": 0.05, "checkpoint_every": 250_000, **overrides})
 
     def validate(self):
         """Raise ValueError naming the first setting that cannot run."""

@@ -1,0 +1,355 @@
+"""Atari (Section V-C): the action map, the preprocessing, life loss, scores, pickling, frame replay."""
+
+import copy
+import csv
+import io
+import json
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("ale_py")
+cv2 = pytest.importorskip("cv2")
+
+import envs  # noqa: E402
+import man  # noqa: E402
+from envs import make_atari, normalized_score  # noqa: E402
+from man import FrameReplayBuffer  # noqa: E402
+
+LIVES_GAME = "Frostbite"  # a Table I game with 4 lives, over in ~500 random steps, rewards of 10
+
+
+def random_actions(seed, count):
+    return np.random.default_rng(seed).integers([9, 2], size=(count, 2))
+
+
+# -- the env ----------------------------------------------------------------------------------
+
+
+def test_importing_loads_neither_ale_py_nor_opencv():
+    code = "import sys, envs, man; print('ale_py' in sys.modules, 'cv2' in sys.modules)"
+    root = Path(__file__).resolve().parent.parent
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=root)
+    assert out.stdout.split() == ["False", "False"]
+
+
+def test_joystick_fire_maps_the_18_combinations_to_their_ale_actions():
+    env = make_atari("Boxing")
+    meanings = env.unwrapped.get_action_meanings()
+    assert len(meanings) == 18 and env.action_space == gym.spaces.MultiDiscrete([9, 2])
+    indices = set()
+    for d, direction in enumerate(envs.JOYSTICK):
+        for fire in (0, 1):
+            index = env.action(np.array([d, fire]))
+            expected = ("" if d == 0 else direction) + ("FIRE" if fire else "")
+            assert meanings[index] == (expected or "NOOP"), (d, fire)
+            indices.add(index)
+    assert indices == set(range(18))
+
+
+def test_registered_with_gymnasium_and_bad_names_list_the_valid_ones():
+    env = gym.make("man/Atari-v0", game="Boxing", training=False)
+    assert env.observation_space == gym.spaces.Box(0, 255, (4, 84, 84), np.uint8)
+    assert env.action_space == gym.spaces.MultiDiscrete([9, 2])
+    for game in envs.ATARI_GAMES:  # every Table I game is an ALE game
+        assert game in envs.atari_game_names()
+    with pytest.raises(ValueError, match="unknown Atari game 'boxing'.*Boxing.*Seaquest"):
+        make_atari("boxing")
+
+
+def test_preprocessing_is_deepmind_frame_for_frame():
+    """Replays the env's actions on a bare emulator and preprocesses by hand: the no-op start
+    from the env's RNG, 4 frames per action, the max of the last two, grayscale, 84x84."""
+    env = make_atari("Seaquest", training=False)
+    obs, _ = env.reset(seed=3)
+    assert obs.shape == (4, 84, 84) and obs.dtype == np.uint8
+    assert all(np.array_equal(frame, obs[-1]) for frame in obs)  # reset padding: the first frame
+    from ale_py.env import AtariEnv
+
+    bare = AtariEnv("seaquest", frameskip=1, repeat_action_probability=0.0, full_action_space=True)
+    bare.reset(seed=3)
+    noops = int(bare.np_random.integers(1, 31))
+    for _ in range(noops):
+        bare.step(0)
+    assert env.unwrapped.ale.getEpisodeFrameNumber() == noops
+    assert env.unwrapped.ale.getFloat("repeat_action_probability") == 0.0  # no sticky actions
+    for t, a in enumerate(random_actions(0, 50)):
+        previous = obs
+        obs, *_ = env.step(a)
+        screens = []
+        for _ in range(4):
+            bare.step(env.action(a))
+            screens.append(bare.ale.getScreenGrayscale())
+        pooled = np.maximum(screens[-2], screens[-1])
+        assert np.array_equal(obs[-1], cv2.resize(pooled, (84, 84), interpolation=cv2.INTER_AREA)), t
+        assert np.array_equal(obs[:-1], previous[1:])  # the stack shifts by one frame
+    assert env.unwrapped.ale.getEpisodeFrameNumber() == noops + 4 * 50
+
+
+def test_no_op_starts_differ_between_seeds():
+    env = make_atari("Boxing")
+    starts = set()
+    for seed in range(5):
+        env.reset(seed=seed)
+        starts.add(env.unwrapped.ale.getEpisodeFrameNumber())
+    assert len(starts) > 1 and min(starts) >= 1 and max(starts) <= 30
+    env = make_atari("Boxing", noop_max=0)
+    env.reset(seed=0)
+    assert env.unwrapped.ale.getEpisodeFrameNumber() == 0
+
+
+def play(env, actions):
+    """Step through ``actions``, resetting when an episode ends; returns one dict per step."""
+    steps = []
+    for a in actions:
+        obs, reward, terminated, truncated, info = env.step(a)
+        steps.append({"obs": obs, "reward": reward, "terminated": terminated, "truncated": truncated,
+                      "info": info, "lives": env.unwrapped.ale.lives(),
+                      "frame": env.unwrapped.ale.getEpisodeFrameNumber()})
+        if terminated or truncated:
+            env.reset()
+    return steps
+
+
+def test_training_env_ends_episodes_at_a_lost_life_and_goes_on_with_the_game():
+    env = make_atari(LIVES_GAME, training=True)
+    _, info = env.reset(seed=0)
+    assert info["lives"] == 4
+    for a in random_actions(1, 5_000):
+        obs, reward, terminated, truncated, info = env.step(a)
+        assert -1.0 <= reward <= 1.0
+        if terminated:
+            break
+    assert info["lives"] == 3 and "episode_metrics" not in info  # a life lost, not the game
+    frame_number = env.unwrapped.ale.getEpisodeFrameNumber()
+    obs, _ = env.reset()
+    assert env.unwrapped.ale.lives() == 3  # the same game, not a new one with 4 lives
+    assert env.unwrapped.ale.getEpisodeFrameNumber() == frame_number + 4  # one no-op step on
+    assert all(np.array_equal(frame, obs[-1]) for frame in obs)  # a fresh stack for the new life
+
+
+def test_training_env_plays_the_same_game_as_the_evaluation_env():
+    """Same seed, and the evaluation env given the training env's actions plus a no-op where
+    the training env went on after a lost life: one game, frame for frame. The training env
+    clips and ends an episode per life; both report the same unclipped game score."""
+    train_env, eval_env = make_atari(LIVES_GAME, training=True), make_atari(LIVES_GAME, training=False)
+    train_env.reset(seed=5)
+    eval_env.reset(seed=5)
+    train, replayed, index = [], [], []  # index[t]: training step t's place in replayed
+    for a in random_actions(2, 5_000):
+        train.append(play(train_env, [a])[0])
+        index.append(len(replayed))
+        replayed.append(a)
+        if "episode_metrics" in train[-1]["info"]:
+            break
+        if train[-1]["terminated"]:  # a life lost: the training env's reset took a no-op step
+            replayed.append(np.array([0, 0]))
+    evaluation = play(eval_env, replayed)
+    assert [step["lives"] for step in train if step["terminated"]] == [3, 2, 1, 0]
+    assert not any(step["terminated"] for step in evaluation[:-1])  # the whole game is one episode
+    assert evaluation[-1]["terminated"] and evaluation[-1]["lives"] == 0
+    for step, i in zip(train, index):
+        assert np.array_equal(step["obs"][-1], evaluation[i]["obs"][-1])
+        assert step["reward"] == np.clip(evaluation[i]["reward"], -1, 1)
+    raw = [step["reward"] for step in evaluation]
+    assert max(raw) > 1  # Frostbite scores 10 a floe: the clipping shows
+    score = train[-1]["info"]["episode_metrics"]["score"]
+    assert isinstance(score, float) and score == sum(raw) > 0
+    assert evaluation[-1]["info"]["episode_metrics"] == {"score": score, "normalized_score": normalized_score(LIVES_GAME, score)}
+    assert train_env.metadata["episode_metrics"] == ("score", "normalized_score")  # the columns man train logs
+
+
+def test_env_pickles_and_continues_identically():
+    for training in (True, False):
+        env = gym.make("man/Atari-v0", game=LIVES_GAME, training=training)
+        env.reset(seed=0)
+        play(env, random_actions(3, 150))
+        restored, copied = pickle.loads(pickle.dumps(env)), copy.deepcopy(env)
+        assert restored.spec.id == "man/Atari-v0" and restored.spec.kwargs["game"] == LIVES_GAME
+        actions = random_actions(4, 600)  # past lost lives and a game over: resets and no-op starts
+        expected = play(env, actions)
+        assert sum(step["terminated"] for step in expected) >= (3 if training else 1)
+        for other in (restored, copied):
+            steps = play(other, actions)
+            for step, want in zip(steps, expected):
+                assert np.array_equal(step["obs"], want["obs"])
+                assert {k: v for k, v in step.items() if k != "obs"} == {k: v for k, v in want.items() if k != "obs"}
+
+
+# -- the scores -------------------------------------------------------------------------------
+
+
+def test_normalized_score_reproduces_table_one():
+    # Table I: DQN on Boxing 1707.86 %, van Hasselt et al.'s score 71.8 (FACTS §3)
+    assert round(envs.ATARI_SCORES["Boxing"][0] + 17.0786 * 4.2, 1) == 71.8
+    assert normalized_score("Boxing", 71.8) == pytest.approx(17.0786, abs=0.05 / 4.2)  # 71.8 ± 0.05
+    assert normalized_score("Boxing", 0.1) == 0.0 and normalized_score("Boxing", 4.3) == pytest.approx(1.0)
+    assert normalized_score("Tennis", -8.9) == pytest.approx(1.0)  # negative scores
+    with pytest.raises(ValueError, match="Boxing"):
+        normalized_score("Pong", 0)
+
+
+def test_table_one_transcription_matches_its_mean_and_median_rows():
+    assert set(envs.PAPER_TABLE_I) == set(envs.ATARI_SCORES)
+    for agent in ("dqn", "ddqn", "man"):
+        column = [row[agent] for row in envs.PAPER_TABLE_I.values()]
+        assert np.median(column) == pytest.approx(envs.PAPER_TABLE_I_MEDIAN[agent], abs=0.05)
+        # the paper's own MAN mean, 397.7 %, is 0.3 below the mean of its column (398.0 %)
+        tolerance = 0.35 if agent == "man" else 0.05
+        assert np.mean(column) == pytest.approx(envs.PAPER_TABLE_I_MEAN[agent], abs=tolerance)
+
+
+# -- the frame replay buffer ------------------------------------------------------------------
+
+
+class Everything:
+    """An rng stand-in whose ``integers(high, size)`` is ``0, 1, ..., high - 1``: sample all."""
+
+    def integers(self, high, size):
+        return np.arange(high)
+
+
+def check_buffer(buffer, record):
+    """Every sampleable transition is the newest ones, and each is exactly as recorded.
+
+    ``record[t] = (s, a, s_next, terminated)``; transition t was added with reward t."""
+    batch = buffer.sample(buffer.size, Everything())
+    tags = batch.r.astype(int)
+    assert sorted(tags) == list(range(len(record) - buffer.size, len(record)))
+    for j, t in enumerate(tags):
+        s, a, s_next, terminated = record[t]
+        assert np.array_equal(batch.s[j], s) and np.array_equal(batch.s_next[j], s_next), t
+        assert np.array_equal(batch.a[j], a) and batch.terminated[j] == terminated
+
+
+def record_atari(steps):
+    env = make_atari(LIVES_GAME, training=True)
+    s, _ = env.reset(seed=0)
+    record = []
+    for a in random_actions(5, steps):
+        s_next, _, terminated, truncated, _ = env.step(a)
+        record.append((s, a, s_next, float(terminated)))
+        s = s_next
+        if terminated or truncated:
+            s, _ = env.reset()
+    return record
+
+
+def test_frame_buffer_gives_back_the_real_env_stacks_across_episodes_and_wrap_around():
+    record = record_atari(700)
+    starts = 1 + sum(terminated for *_, terminated in record[:-1])
+    assert starts >= 4  # lost lives and a game over, each a new stack
+    buffer = FrameReplayBuffer(300)
+    for t, (s, a, s_next, terminated) in enumerate(record):
+        buffer.add(s, a, t, s_next, terminated)
+        if t in (150, 299, 450, 699):  # before, at and after the wrap-around
+            check_buffer(buffer, record[: t + 1])
+    # full, but some of the oldest transitions' frames are gone: at most one per episode start
+    assert 300 - starts <= buffer.size < 300
+    batch = buffer.sample(32, np.random.default_rng(0))
+    assert batch.s.shape == batch.s_next.shape == (32, 4, 84, 84) and batch.s.dtype == np.uint8
+    assert batch.a.shape == (32, 2) and batch.a.dtype == np.int64
+    assert batch.r.dtype == batch.terminated.dtype == np.float32
+    # the frames written: one per transition and one per episode start (the reset padding)
+    assert buffer.frames_added == len(record) + starts
+
+
+def test_frame_buffer_is_exact_for_any_padding_and_episode_length():
+    """Random 2x3 frames, zero padding, episodes of 1 to 6 steps, a ring of 7."""
+    rng = np.random.default_rng(0)
+
+    class Frames(gym.Env):
+        observation_space = gym.spaces.Box(0, 255, (2, 3), np.uint8)
+        action_space = gym.spaces.Discrete(2)
+
+        def reset(self, *, seed=None, options=None):
+            self.left = int(rng.integers(1, 7))
+            return rng.integers(0, 2, (2, 3), dtype=np.uint8), {}  # values 0, 1: repeated frames happen
+
+        def step(self, action):
+            self.left -= 1
+            return rng.integers(0, 2, (2, 3), dtype=np.uint8), 0.0, self.left == 0, False, {}
+
+    env = gym.wrappers.FrameStackObservation(Frames(), 4, padding_type="zero")
+    buffer, record = FrameReplayBuffer(7, obs_shape=(4, 2, 3), n=1), []
+    s, _ = env.reset()
+    for t in range(400):
+        a = rng.integers(2, size=1)
+        s_next, _, terminated, _, _ = env.step(a)
+        record.append((s, a, s_next, float(terminated)))
+        buffer.add(s, a, t, s_next, terminated)
+        check_buffer(buffer, record)
+        s = s_next if not terminated else env.reset()[0]
+
+
+def test_frame_buffer_stores_about_one_frame_per_transition():
+    buffer = FrameReplayBuffer(1_000_000)  # 7.1 GB, allocated lazily
+    frames = 84 * 84 * (1_000_000 + 4) / 1_000_000
+    others = 4 * 8 + 8 + 2 * 8 + 4 + 4  # frame numbers of s, of s' newest, a, r, terminated
+    assert buffer.bytes_per_transition == pytest.approx(frames + others)
+    assert buffer.bytes_per_transition < 1.01 * 84 * 84
+    with pytest.raises(ValueError, match="shifted by one frame"):
+        buffer.add(np.zeros((4, 84, 84), np.uint8), [0, 0], 0.0, np.ones((4, 84, 84), np.uint8), False)
+
+
+def test_frame_buffer_state_dict_round_trip_continues_identically():
+    record = record_atari(250)
+    original = FrameReplayBuffer(100)
+    for t, (s, a, s_next, terminated) in enumerate(record[:200]):
+        original.add(s, a, t, s_next, terminated)
+    state = original.state_dict()
+    assert all(isinstance(v, (torch.Tensor, int)) for v in state.values())
+    saved = io.BytesIO()
+    torch.save(state, saved)  # as a checkpoint holds it
+    saved.seek(0)
+    restored = FrameReplayBuffer(100)
+    restored.load_state_dict(torch.load(saved, weights_only=True))
+    for t, (s, a, s_next, terminated) in enumerate(record[200:], start=200):
+        original.add(s, a, t, s_next, terminated)
+        restored.add(s.copy(), a, t, s_next, terminated)  # a resumed run hands in a copy of s
+    assert restored.frames_added == original.frames_added and restored.size == original.size
+    check_buffer(restored, record)
+    one, two = original.sample(64, np.random.default_rng(1)), restored.sample(64, np.random.default_rng(1))
+    assert all(np.array_equal(x, y) for x, y in zip(one, two))
+    with pytest.raises(ValueError, match="capacity"):
+        FrameReplayBuffer(50).load_state_dict(state)
+
+
+# -- man train atari and man report -------------------------------------------------------------
+
+
+def test_a_short_atari_run_through_the_cli_and_its_table_i_row(tmp_path):
+    from typer.testing import CliRunner
+
+    import cli
+
+    out = tmp_path / "boxing"
+    runner = CliRunner()
+    result = runner.invoke(cli.app, ["train", "atari", "--game", "Boxing", "--steps", "300", "--learning-starts", "100",
+                                     "--buffer-size", "1000", "--eval-episodes", "1", "--hidden", "16",
+                                     "--out", str(out), "--quiet"])
+    assert result.exit_code == 0, result.output
+    config = json.loads((out / "config.json").read_text())
+    assert config["env_kwargs"] == {"game": "Boxing"} and config["lr"] == 6.25e-5 and config["train_every"] == 4
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["mean_normalized_score"] == pytest.approx(normalized_score("Boxing", summary["mean_score"]))
+    header = (out / "eval.csv").read_text().splitlines()[0].split(",")
+    assert header[-2:] == ["mean_score", "mean_normalized_score"]
+    csv_out = tmp_path / "table.csv"
+    result = runner.invoke(cli.app, ["report", str(out), "--csv", str(csv_out)])
+    assert result.exit_code == 0, result.output
+    rows = list(csv.reader(csv_out.open()))
+    assert rows[0] == ["game", "paper DQN", "paper DDQN", "paper MAN", "ours MAN", "our_agent_steps"]
+    assert rows[1][:4] == ["Boxing", "1707.86", "1942.86", "2239.29"]
+    assert float(rows[1][4]) == pytest.approx(100 * summary["mean_normalized_score"])
+    assert rows[1][5] == "man: 300 (short run)"
+    maze = tmp_path / "maze"
+    assert runner.invoke(cli.app, ["train", "maze", "--steps", "50", "--eval-episodes", "1", "--out", str(maze), "--quiet"]).exit_code == 0
+    result = runner.invoke(cli.app, ["report", str(maze)])
+    assert result.exit_code == 2 and "not a run of one of Table I's games" in result.output
