@@ -283,3 +283,72 @@ def test_close_twice_and_reset_after_close():
     obs, info = env.reset(seed=0)
     assert obs.shape == (20,)
     env.close()
+
+
+def test_a_resumed_training_run_continues_exactly_as_the_uninterrupted_one():
+    """Trainer.state_dict at step 60, through torch.save, into a fresh Trainer: the same episodes
+    and weights at 150 as a run that checkpointed at step 60 and went on. (Pickling restarts the
+    env's simulation from its numbers, the original's as well as the copy's, so the reference
+    run must checkpoint at the same steps: a run's physics depends on where it checkpoints.)"""
+    import io
+
+    import torch
+
+    import man
+
+    config = dict(steps=150, learning_starts=40, eval_every=0, eval_episodes=2, hidden=(16,), checkpoint_every=60)
+    # checkpoints at 60 and 120: the resumed run checkpoints at 120 as the uninterrupted one does
+
+    def trainer():
+        return man.Trainer(envs.StackEnv(), man.Config(**config), envs.StackEnv())
+
+    def recorder(run, events):
+        def record(event):  # as the CLI does: a Checkpoint event saves the trainer's state
+            if isinstance(event, man.Checkpoint):
+                run.state_dict()
+            events.append(event)
+        return record
+
+    whole, whole_episodes = trainer(), []
+    whole.run(recorder(whole, whole_episodes))
+    first, saved = trainer(), io.BytesIO()
+    first.run(stop=lambda: first.step == 60)
+    torch.save(first.state_dict(), saved)
+    saved.seek(0)
+    second, episodes = trainer(), []
+    second.load_state_dict(torch.load(saved, weights_only=True))
+    second.run(recorder(second, episodes))
+    after = [e for e in whole_episodes if isinstance(e, man.Episode) and e.step > 60]
+    assert [e for e in episodes if isinstance(e, man.Episode)] == after and after
+    for p, q in zip(whole.agent.q_online.parameters(), second.agent.q_online.parameters()):
+        assert torch.equal(p, q)
+
+
+def test_man_train_stack_and_eval_save_images(tmp_path):
+    """The CLI: eval.csv and summary.json carry the pile's metrics; --save-images writes each final pile."""
+    import csv
+    import json
+
+    from typer.testing import CliRunner
+
+    import cli
+
+    runner, out = CliRunner(), tmp_path / "stack"
+    result = runner.invoke(cli.app, ["train", "stack", "--agent", "dqn", "--steps", "60", "--learning-starts", "30",
+                                     "--eval-episodes", "2", "--hidden", "8", "--out", str(out), "--quiet"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert {"mean_height", "mean_bumpiness", "mean_fell"} <= set(summary)
+    rows = list(csv.DictReader((out / "eval.csv").open()))
+    assert float(rows[-1]["mean_height"]) == summary["mean_height"] > 0
+    result = runner.invoke(cli.app, ["eval", str(out), "--episodes", "2", "--save-images"])
+    assert result.exit_code == 0, result.output
+    images = sorted((out / "images").glob("*.png"))
+    assert [p.name for p in images] == ["episode-000.png", "episode-001.png"]
+    import matplotlib.image
+
+    assert matplotlib.image.imread(images[0]).shape[:2] == (240, 400)
+    maze = tmp_path / "maze"
+    assert runner.invoke(cli.app, ["train", "maze", "--steps", "20", "--eval-episodes", "1", "--out", str(maze), "--quiet"]).exit_code == 0
+    result = runner.invoke(cli.app, ["eval", str(maze), "--save-images"])
+    assert result.exit_code == 2 and "does not render images" in result.output
