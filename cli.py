@@ -106,6 +106,8 @@ def make_env(env_id: str, env_kwargs: dict):
 # given on the command line win). Any other gymnasium id takes the maze's defaults.
 ENV_OPTIONS = {"maze": ("dims", "size", "max_steps"), "stack": (), "atari": ("game",)}
 ENV_DEFAULTS = {"maze": man.Config, "stack": man.Config.stack, "atari": man.Config.atari}
+# what the evaluation env adds to the kwargs: Atari evaluates whole games with raw rewards
+EVAL_KWARGS = {"atari": {"training": False}}
 
 
 def env_spec(name: str, options: dict, given: set[str]) -> tuple[str, dict]:
@@ -394,7 +396,8 @@ def train(
         settings.update({name: defaults[name] for name in settings
                          if name not in given and (name != "checkpoint_every" or defaults[name])})
     torch.set_num_threads(threads)
-    train_env, eval_env = make_env(env_id, env_kwargs), make_env(env_id, env_kwargs)
+    eval_kwargs = {**env_kwargs, **EVAL_KWARGS.get(env, {})}
+    train_env, eval_env = make_env(env_id, env_kwargs), make_env(env_id, eval_kwargs)
     try:
         config = man.Config(**settings)
         trainer = man.Trainer(train_env, config, eval_env)
@@ -414,7 +417,7 @@ def train(
         run_dir.mkdir(parents=True, exist_ok=True)
         for name in RUN_FILES:  # --force: nothing of the old run may survive beside the new one
             (run_dir / name).unlink(missing_ok=True)
-    record = {"env": env, "env_id": env_id, "env_kwargs": env_kwargs, "preset": preset.value if resume is None else record["preset"],
+    record = {"env": env, "env_id": env_id, "env_kwargs": env_kwargs, "eval_env_kwargs": eval_kwargs, "preset": preset.value if resume is None else record["preset"],
               "threads": threads, **dataclasses.asdict(config), "versions": versions()}
     (run_dir / "config.json").write_text(json.dumps(record, indent=2) + "\n")
 
@@ -481,11 +484,12 @@ def eval_run(
     """Rebuild a run's env and agent, load its weights and play evaluation episodes."""
     record, state = read_run(run_dir, "model.pt")
     settings = {**recorded_settings(record), "device": device}
-    env = make_env(record["env_id"], record["env_kwargs"])
+    eval_kwargs = {**record["env_kwargs"], **EVAL_KWARGS.get(record["env"], {})}  # the run's evaluation env
+    env = make_env(record["env_id"], eval_kwargs)
     if save_images:
         if "rgb_array" not in env.metadata.get("render_modes", ()):
             fail(f"--save-images: {record['env']} does not render images")
-        env = make_env(record["env_id"], {**record["env_kwargs"], "render_mode": "rgb_array"})
+        env = make_env(record["env_id"], {**eval_kwargs, "render_mode": "rgb_array"})
     try:
         config = man.Config(**settings)
         config.validate()

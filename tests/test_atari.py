@@ -339,6 +339,8 @@ def test_a_short_atari_run_through_the_cli_and_its_table_i_row(tmp_path):
     assert config["env_kwargs"] == {"game": "Boxing"} and config["lr"] == 6.25e-5 and config["train_every"] == 4
     summary = json.loads((out / "summary.json").read_text())
     assert summary["mean_normalized_score"] == pytest.approx(normalized_score("Boxing", summary["mean_score"]))
+    assert summary["mean_return"] == summary["mean_score"]  # evaluation plays with raw rewards
+    assert config["eval_env_kwargs"] == {"game": "Boxing", "training": False}
     header = (out / "eval.csv").read_text().splitlines()[0].split(",")
     assert header[-2:] == ["mean_score", "mean_normalized_score"]
     csv_out = tmp_path / "table.csv"
