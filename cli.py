@@ -538,10 +538,11 @@ def report(
         game = record.get("env_kwargs", {}).get("game")
         if record.get("env") != "atari" or game not in envs.ATARI_SCORES:
             fail(f"{run_dir} is not a run of one of Table I's games ('man train atari --game NAME')")
-        ours.setdefault((game, record["agent"]), []).append((summary["mean_normalized_score"], summary["steps"]))
-    agents = [agent for agent in man.AGENTS if any(a == agent for _, a in ours)]
+        agent = record["agent"].upper() + (" shared torso" if record.get("shared_torso") else "")
+        ours.setdefault((game, agent), []).append((summary["mean_normalized_score"], summary["steps"]))
+    agents = sorted({agent for _, agent in ours})
     games = [game for game in envs.ATARI_SCORES if any(g == game for g, _ in ours)]
-    columns = [f"paper {name.upper()}" for name in ("dqn", "ddqn", "man")] + [f"ours {agent.upper()}" for agent in agents]
+    columns = [f"paper {name.upper()}" for name in ("dqn", "ddqn", "man")] + [f"ours {agent}" for agent in agents]
     cells = {game: [envs.PAPER_TABLE_I[game][name] for name in ("dqn", "ddqn", "man")] for game in games}
     steps = {}
     for game in games:

@@ -350,7 +350,7 @@ def test_a_short_atari_run_through_the_cli_and_its_table_i_row(tmp_path):
     assert rows[0] == ["game", "paper DQN", "paper DDQN", "paper MAN", "ours MAN", "our_agent_steps"]
     assert rows[1][:4] == ["Boxing", "1707.86", "1942.86", "2239.29"]
     assert float(rows[1][4]) == pytest.approx(100 * summary["mean_normalized_score"])
-    assert rows[1][5] == "man: 300 (short run)"
+    assert rows[1][5] == "MAN: 300 (short run)"
     maze = tmp_path / "maze"
     assert runner.invoke(cli.app, ["train", "maze", "--steps", "50", "--eval-episodes", "1", "--out", str(maze), "--quiet"]).exit_code == 0
     result = runner.invoke(cli.app, ["report", str(maze)])
