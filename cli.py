@@ -117,7 +117,7 @@ def env_spec(name: str, options: dict, given: set[str]) -> tuple[str, dict]:
     stray = sorted(given - set(own))
     if stray:
         owner = next((env for env, names in ENV_OPTIONS.items() if stray[0] in names), "?")
-        fail(f"--{stray[0].replace('_', '-')} only applies to the {owner}, not to {name!r}")
+        fail(f"--{stray[0].replace('_', '-')} only applies to 'man train {owner}', not to {name!r}")
     if name in envs.ENVS:
         return envs.ENVS[name], {key: options[key] for key in own}
     return name, {}

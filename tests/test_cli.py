@@ -101,6 +101,8 @@ BAD_TRAIN = {
     "batch size 0": ["maze", "--batch-size", "0"],
     "device unknown": ["maze", "--device", "tpu"],
     "maze option on another env": ["CartPole-v1", "--dims", "3"],
+    "atari option on the maze": ["maze", "--game", "Pong"],
+    "paper preset off the maze": ["stack", "--preset", "paper"],
     "continuous actions": ["Pendulum-v1"],
     "no env": [],
     "size abc": ["maze", "--size", "abc"],
