@@ -355,3 +355,30 @@ def test_a_short_atari_run_through_the_cli_and_its_table_i_row(tmp_path):
     assert runner.invoke(cli.app, ["train", "maze", "--steps", "50", "--eval-episodes", "1", "--out", str(maze), "--quiet"]).exit_code == 0
     result = runner.invoke(cli.app, ["report", str(maze)])
     assert result.exit_code == 2 and "not a run of one of Table I's games" in result.output
+
+
+def test_a_resumed_atari_run_continues_exactly_as_the_uninterrupted_one():
+    """Trainer.state_dict at step 60 through torch.save into a fresh Trainer: at step 140 the same
+    weights, replay memory and observation as the run that went straight on (lives are lost on
+    the way: Frostbite)."""
+    config = man.Config.atari(steps=10_000, learning_starts=40, buffer_size=500, hidden=(8,), eval_every=0,
+                              eps_decay_steps=100)
+
+    def trainer():
+        return man.Trainer(make_atari(LIVES_GAME), config, make_atari(LIVES_GAME, training=False))
+
+    whole = trainer()
+    whole.run(stop=lambda: whole.step == 140)
+    first, saved = trainer(), io.BytesIO()
+    first.run(stop=lambda: first.step == 60)
+    torch.save(first.state_dict(), saved)
+    saved.seek(0)
+    second = trainer()
+    second.load_state_dict(torch.load(saved, weights_only=True))
+    second.run(stop=lambda: second.step == 140)
+    assert second.episode == whole.episode > 0
+    assert np.array_equal(second.obs, whole.obs)
+    for p, q in zip(whole.agent.q_online.parameters(), second.agent.q_online.parameters()):
+        assert torch.equal(p, q)
+    one, two = whole.buffer.sample(32, np.random.default_rng(0)), second.buffer.sample(32, np.random.default_rng(0))
+    assert all(np.array_equal(x, y) for x, y in zip(one[:5], two[:5]))
