@@ -110,6 +110,11 @@ ENV_DEFAULTS = {"maze": man.Config, "stack": man.Config.stack, "atari": man.Conf
 EVAL_KWARGS = {"atari": {"training": False}}
 
 
+def eval_env_kwargs(name: str, env_kwargs: dict) -> dict:
+    """The kwargs of the evaluation env of ``man train NAME`` (and of ``man eval``)."""
+    return {**env_kwargs, **EVAL_KWARGS.get(name, {})}
+
+
 def env_spec(name: str, options: dict, given: set[str]) -> tuple[str, dict]:
     """The gymnasium id and kwargs of ``man train ENV``: a short name (``maze``, ``stack``,
     ``atari``) or any id. ``options``: the env options' values; ``given``: those typed."""
@@ -396,7 +401,7 @@ def train(
         settings.update({name: defaults[name] for name in settings
                          if name not in given and (name != "checkpoint_every" or defaults[name])})
     torch.set_num_threads(threads)
-    eval_kwargs = {**env_kwargs, **EVAL_KWARGS.get(env, {})}
+    eval_kwargs = eval_env_kwargs(env, env_kwargs)
     train_env, eval_env = make_env(env_id, env_kwargs), make_env(env_id, eval_kwargs)
     try:
         config = man.Config(**settings)
@@ -484,7 +489,7 @@ def eval_run(
     """Rebuild a run's env and agent, load its weights and play evaluation episodes."""
     record, state = read_run(run_dir, "model.pt")
     settings = {**recorded_settings(record), "device": device}
-    eval_kwargs = {**record["env_kwargs"], **EVAL_KWARGS.get(record["env"], {})}  # the run's evaluation env
+    eval_kwargs = eval_env_kwargs(record["env"], record["env_kwargs"])
     env = make_env(record["env_id"], eval_kwargs)
     if save_images:
         if "rgb_array" not in env.metadata.get("render_modes", ()):
