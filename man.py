@@ -35,7 +35,7 @@ from torch import nn
 __version__ = "0.1.0"
 CHECKPOINT_FORMAT = 2  # bump when Trainer.state_dict changes shape
 
-AGENTS = ("man", "dqn", "ddqn")
+AGENTS = ("man", "dqn", "ddqn", "branch")
 TARGETS = ("paper", "code", "chain")
 LOSSES = ("huber", "mse")
 
@@ -158,6 +158,20 @@ def chain_target(r, terminated, gamma, v_now, v1_next):
     # k = n: y^n = r_t + γ (1 − D_t) V^1(s_{t+1})
     y[..., -1] = r + gamma * (1 - terminated) * v1_next
     return y
+
+
+def branch_target(r, terminated, gamma, v_next):
+    r"""The Action Branching target (BDQ, Tavakoli et al. 2018, Eq. 6), one value for all
+    branches: the mean of the branches' Double-DQN values at s',
+
+    .. math::
+        y = r_t + \gamma (1 - D_t) \frac{1}{n} \sum_{d=1}^{n} Q_d(s_{t+1}, \arg\max_{a_d} Q_d(s_{t+1}, a_d; \theta); \theta^-)
+
+    The branches see s only, never the other sub-actions: this is MAN without the enriched
+    state. ``v_next``: (..., n). Returns y: (..., n), the same column n times.
+    """
+    y = r + gamma * (1 - terminated) * v_next.mean(dim=-1)
+    return y[..., None].expand(v_next.shape)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -285,6 +299,17 @@ class NatureCNN(nn.Module):
         return x.reshape(x.shape[0], self.copies, -1).transpose(0, 1)  # (copies, B, 64·7·7)
 
 
+class MLPTorso(nn.Module):
+    """One hidden layer (ReLU) shared by all heads, for flat observations: (B, D) -> (1, B, F)."""
+
+    def __init__(self, obs_dim, width):
+        super().__init__()
+        self.linear, self.features = nn.Linear(obs_dim, width), width
+
+    def forward(self, s):
+        return torch.relu(self.linear(s.float()))[None]
+
+
 class QNetworks(nn.Module):
     """``Q^1, ..., Q^n``: network k maps the enriched state ``u^k`` to ``K^k`` values. DQN and
     Double DQN use it with n = 1 and ``K^1 = prod(K^k)``.
@@ -292,8 +317,10 @@ class QNetworks(nn.Module):
     A network is a torso ``φ^k`` and an MLP head (ReLU): ``Q^k(u^k) = head^k(φ^k(s), a^{1:k-1})``.
     For a flat observation the torso is the identity (the maze, the stacking task); for a
     (C, H, W) stack of frames it is the Nature CNN (:class:`NatureCNN`), one per sub-action as
-    in the paper, or one shared by all heads with ``shared_torso=True`` (the shared feature
-    module of the paper's conclusion; same loss, fewer parameters).
+    in the paper. With ``shared_torso=True`` all heads share one torso (the shared feature
+    module of the paper's conclusion; same loss, fewer parameters): one Nature CNN for frames,
+    or, for a flat observation, the first hidden layer (:class:`MLPTorso`). With
+    ``enriched=False`` head k sees ``φ(s)`` only, never ``a^{1:k-1}`` (the ``branch`` agent).
 
     Why the head weights are stacked: on a CPU, small matmuls cost little next to the fixed
     cost of each torch call, so n separate MLPs are n times slower than they need be. Each
@@ -306,17 +333,21 @@ class QNetworks(nn.Module):
     one update went from 9.9 ms with six ``nn.Sequential`` to about 3.5 ms.)
     """
 
-    def __init__(self, obs_dim, nvec, hidden, shared_torso=False):
+    def __init__(self, obs_dim, nvec, hidden, shared_torso=False, enriched=True):
         super().__init__()
         # obs_dim: the length of a flat observation, or the (C, H, W) shape of frames
         obs_shape = (int(obs_dim),) if np.ndim(obs_dim) == 0 else tuple(int(d) for d in obs_dim)
         self.obs_shape, self.nvec, self.n = obs_shape, tuple(nvec), len(nvec)
-        if len(obs_shape) == 1:
-            self.torso, self.features = None, obs_shape[0]  # φ(s) = s
-        else:
+        self.enriched = enriched
+        if len(obs_shape) > 1:
             self.torso = NatureCNN(obs_shape, copies=1 if shared_torso else self.n)
-            self.features = self.torso.features
-        self.offsets = [self.features + sum(self.nvec[:k]) for k in range(self.n)]  # code of a^k starts here
+        elif shared_torso:
+            self.torso, hidden = MLPTorso(obs_shape[0], hidden[0]), hidden[1:]
+        else:
+            self.torso = None  # φ(s) = s
+        self.features = obs_shape[0] if self.torso is None else self.torso.features
+        # the one-hot code of a^k starts at offsets[k]; without enrichment there are no codes
+        self.offsets = [self.features + (sum(self.nvec[:k]) if enriched else 0) for k in range(self.n)]
         self.width = self.offsets[-1]  # φ(s) and the one-hot codes of a^1..a^{n-1}
         widths = [self.width, *hidden, max(self.nvec)]
         self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
@@ -353,6 +384,8 @@ class QNetworks(nn.Module):
         different inputs for one enriched state. ``s``: (B, *obs_shape); ``a``: (B, n) long.
         """
         phi = self.encode(s)  # (n, B, F)
+        if not self.enriched:
+            return phi  # u^k = φ(s)
         codes = torch.zeros((s.shape[0], self.width - self.features), dtype=phi.dtype, device=phi.device)
         codes.scatter_(1, a[:, :-1] + self.code_offsets, 1.0)  # (B, codes): a^{1:n-1}
         codes = codes[None] * self.code_mask[:, None, :]  # (n, B, codes): u^k keeps a^{1:k-1} only
@@ -398,12 +431,16 @@ def env_mask(info) -> np.ndarray | None:
 
 
 class Agent:
-    """MAN, DQN and Double DQN as one agent: they differ in the head and the target only.
+    """MAN, DQN, Double DQN and Action Branching as one agent: they differ in the heads and
+    the target only.
 
     - ``man``: n networks, ``Q^k`` over ``u^k`` with ``K^k`` outputs; the target is chosen by
       ``target`` (``paper``, ``code``, ``chain``), each level evaluated Double-DQN style.
     - ``dqn`` / ``ddqn``: one network over the flat product action (``prod(K^k)`` outputs,
       mixed-radix index); target :func:`dqn_target` / :func:`ddqn_target`.
+    - ``branch``: the ablation of the enriched state (BDQ, Tavakoli et al. 2018, without its
+      dueling head): n heads with ``K^k`` outputs over ``φ(s)`` alone, on one shared torso;
+      target :func:`branch_target`.
 
     MAN with one sub-action is Double DQN exactly (tested). ``act(obs, explore)`` is ε-greedy
     per sub-action with ``self.epsilon``, which the training loop schedules. ``obs_dim`` is the
@@ -422,14 +459,17 @@ class Agent:
         if loss not in LOSSES:
             raise ValueError(f"unknown loss {loss!r}; choose one of {', '.join(LOSSES)}")
         self.kind, self.target, self.loss = agent, target, loss
+        self.factored = agent in ("man", "branch")  # a head per sub-action, not one flat head
         self.env_nvec = tuple(int(K) for K in nvec)
-        self.nvec = self.env_nvec if agent == "man" else (math.prod(self.env_nvec),)
+        self.nvec = self.env_nvec if self.factored else (math.prod(self.env_nvec),)
         self.n = len(self.nvec)
         self.gamma, self.tau, self.target_update_every = gamma, tau, target_update_every
         self.device = torch.device(device)
+        branch = agent == "branch"
         with torch.random.fork_rng(devices=[]):  # the one seeding point of the weights
             torch.manual_seed(seed)
-            self.q_online = QNetworks(obs_dim, self.nvec, hidden, shared_torso).to(self.device)
+            self.q_online = QNetworks(obs_dim, self.nvec, hidden, shared_torso or branch,
+                                      enriched=not branch).to(self.device)
         self.q_target = copy.deepcopy(self.q_online).requires_grad_(False)
         # fused Adam: one kernel for all parameters, 2.4x faster here than the default (FACTS §4)
         self.optimizer = torch.optim.Adam(self.q_online.parameters(), lr=lr, eps=adam_eps, fused=True)
@@ -443,7 +483,7 @@ class Agent:
         if mask is None:
             return None
         per_sub_action = torch.split(mask, self.env_nvec, dim=-1)  # n x (B, K^k)
-        heads = per_sub_action if self.kind == "man" else [joint_mask(per_sub_action)]
+        heads = per_sub_action if self.factored else [joint_mask(per_sub_action)]
         valid = torch.zeros((self.n, mask.shape[0], max(self.nvec)), dtype=torch.bool, device=mask.device)
         for k, valid_k in enumerate(heads):
             valid[k, :, : valid_k.shape[-1]] = valid_k
@@ -475,9 +515,9 @@ class Agent:
                 if valid is not None:
                     q_k = q_k.masked_fill(~valid[k, :, :K], -math.inf)
                 a.append(int(q_k.argmax()))
-            if k < self.n - 1:
+            if k < self.n - 1 and net.enriched:
                 u[0, net.offsets[k] + a[k]] = 1.0  # u^{k+1} = (u^k, a^k)
-        return np.array(a) if self.kind == "man" else split_index(a[0], self.env_nvec)
+        return np.array(a) if self.factored else split_index(a[0], self.env_nvec)
 
     @torch.no_grad()
     def greedy(self, s, valid=None):
@@ -495,7 +535,7 @@ class Agent:
             if valid is not None:
                 q_k = q_k.masked_fill(~valid[k, :, :K], -math.inf)
             a[:, k] = q_k.argmax(dim=-1)
-            if k < self.n - 1:
+            if k < self.n - 1 and net.enriched:
                 u[rows, net.offsets[k] + a[:, k]] = 1.0  # u^{k+1} = (u^k, A^k)
         return a
 
@@ -534,6 +574,8 @@ class Agent:
                 q_next_online = q_next_online.masked_fill(~valid_next[0], -math.inf)
             q_next_target = self.q_target(self.q_target.enrich(s_next, a))[0]  # (B, K)
             return ddqn_target(r, terminated, self.gamma, q_next_online, q_next_target)[:, None]
+        if self.kind == "branch":  # the heads ignore the prefix: the greedy chain is each head's argmax
+            return branch_target(r, terminated, self.gamma, self.values(s_next, None, valid_next))
         if self.target == "chain":
             v1_next = self.values(s_next, a, valid_next)[:, 0]  # u^1_{t+1} = s_{t+1}: no prefix
             return chain_target(r, terminated, self.gamma, self.values(s, a, self.valid(mask)), v1_next)
@@ -551,7 +593,7 @@ class Agent:
         """
         s, a_env, r, s_next, terminated, mask, mask_next = (
             None if x is None else torch.as_tensor(x, device=self.device) for x in batch)
-        a = a_env if self.kind == "man" else flat_index(a_env, self.env_nvec)[:, None]  # (B, n)
+        a = a_env if self.factored else flat_index(a_env, self.env_nvec)[:, None]  # (B, n)
         y = self.targets(s, a, r, s_next, terminated, mask, mask_next)  # (B, n)
         q = self.q_online(self.q_online.enrich(s, a))  # (n, B, max K)
         q_taken = q.gather(-1, a.T[..., None]).squeeze(-1).T  # (B, n): Q^k(u^k_t, a^k_t)
@@ -778,7 +820,7 @@ class Config:
     """Every setting of a run. Defaults follow the paper (Section V-A) except where noted."""
 
     agent: str = "man"
-    """``man``, ``dqn`` or ``ddqn``."""
+    """``man``, ``dqn``, ``ddqn`` or ``branch`` (the ablation without the enriched state)."""
     target: str = "paper"
     """Reading of the MAN target: ``paper`` (Algorithm 1), ``code`` (the authors'), ``chain``."""
     steps: int = 30_000
@@ -786,7 +828,8 @@ class Config:
     hidden: tuple[int, ...] = (128, 128)
     """Hidden widths of each Q-network's head. The paper: 256-512-256 (``Config.paper()``)."""
     shared_torso: bool = False
-    """Frames only: one Nature CNN torso for all sub-action heads instead of one per head."""
+    """One torso for all sub-action heads: a Nature CNN for frames, the first hidden layer
+    for flat observations (``branch`` always shares)."""
     lr: float = 1e-3
     """Adam learning rate (the authors' MAN maze code: 1e-3)."""
     adam_eps: float = 1e-8

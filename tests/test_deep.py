@@ -245,7 +245,7 @@ def test_target_maxes_only_over_valid_next_actions(kind):
     agent = man.Agent(obs_dim=3, nvec=(3, 2), agent=kind, target="code", hidden=(8,), seed=2)
     (batch,) = batches(3, (3, 2), 1, batch_size=4)
     s, a, r, s_next, d = (torch.as_tensor(x) for x in batch[:5])
-    a = a if kind == "man" else man.flat_index(a, (3, 2))[:, None]
+    a = a if kind in ("man", "branch") else man.flat_index(a, (3, 2))[:, None]
     only = torch.tensor([[False, True, False, True, False]]).expand(4, 5)  # a^1 = 1 and a^2 = 0 only
     y = agent.targets(s, a, r, s_next, d, mask=only, mask_next=only)
     prefix = torch.tensor([[1, 0]]).expand(4, 2)
@@ -254,6 +254,10 @@ def test_target_maxes_only_over_valid_next_actions(kind):
             q = agent.q_target(agent.q_target.enrich(s_next, a))  # (2, B, 3)
             v = torch.stack([q[0, :, 1], q[1, :, 0]], dim=-1)
             expected = man.man_target(r, d, agent.gamma, v)
+        elif kind == "branch":  # each head alone: Q_1(s', 1) and Q_2(s', 0)
+            q = agent.q_target(agent.q_target.enrich(s_next, a))  # (2, B, 3)
+            v = torch.stack([q[0, :, 1], q[1, :, 0]], dim=-1)
+            expected = man.branch_target(r, d, agent.gamma, v)
         else:
             flat = man.flat_index(prefix, (3, 2))[:, None]
             q = agent.q_target(agent.q_target.enrich(s_next, flat))[0]  # (B, 6)
@@ -270,3 +274,40 @@ def test_epsilon_evaluation_is_repeatable_and_differs_from_greedy():
     first, again = (man.evaluate(agent, env, 5, seed=7, epsilon=0.5) for _ in range(2))
     assert first == again
     assert man.evaluate(agent, env, 5, seed=7) != first
+
+
+def test_branch_heads_see_the_state_only():
+    """The ``branch`` ablation: no head's values depend on the other sub-actions, so acting is
+    each head's own argmax, and its target is the mean of the heads' Double-DQN values."""
+    agent = man.Agent(obs_dim=3, nvec=(3, 4, 2), agent="branch", hidden=(8, 8), seed=5)
+    s = torch.randn(32, 3)
+    with torch.no_grad():
+        q = agent.q_online(agent.q_online.enrich(s, torch.zeros(32, 3, dtype=torch.long)))
+        other = agent.q_online(agent.q_online.enrich(s, torch.tensor([[2, 3, 1]]).expand(32, 3)))
+    torch.testing.assert_close(q, other)
+    assert agent.greedy(s).tolist() == [[int(q[k, i, :K].argmax()) for k, K in enumerate((3, 4, 2))] for i in range(32)]
+    assert agent.act(s[0].numpy(), explore=False).tolist() == agent.greedy(s[:1])[0].tolist()
+    (batch,) = batches(3, (3, 4, 2), 1)
+    s, a, r, s_next, d = (torch.as_tensor(x) for x in batch[:5])
+    with torch.no_grad():
+        q_online = agent.q_online(agent.q_online.enrich(s_next, a))
+        q_target = agent.q_target(agent.q_target.enrich(s_next, a))
+    v = torch.stack([man.double_q(q_online[k, :, :K], q_target[k, :, :K]) for k, K in enumerate((3, 4, 2))], dim=-1)
+    y = (r + agent.gamma * (1 - d) * v.mean(dim=-1))[:, None].expand(-1, 3)
+    torch.testing.assert_close(agent.targets(s, a, r, s_next, d), y)
+
+
+def test_shared_torso_on_flat_observations_is_the_first_hidden_layer():
+    """One first layer for all heads, which every head's loss trains."""
+    separate = man.Agent(obs_dim=4, nvec=(3, 3, 3), hidden=(16, 8), seed=0)
+    shared = man.Agent(obs_dim=4, nvec=(3, 3, 3), hidden=(16, 8), shared_torso=True, seed=0)
+    torso = shared.q_online.torso.linear
+    assert (torso.in_features, torso.out_features) == (4, 16)
+    assert shared.q_online.weights[0].shape == (3, 16 + 3 + 3, 8)  # φ(s) and the codes of a^1, a^2
+    # the torso 4 -> 16 once; then per head (16 + codes) -> 8 -> 3
+    assert sum(p.numel() for p in shared.q_online.parameters()) == (4 * 16 + 16) + 3 * (22 * 8 + 8) + 3 * (8 * 3 + 3)
+    assert separate.q_online.torso is None
+    before = torso.weight.detach().clone()
+    for batch in batches(4, (3, 3, 3), 3):
+        shared.update(batch)
+    assert not torch.equal(before, torso.weight)

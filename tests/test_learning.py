@@ -64,3 +64,13 @@ def test_deep_agents_solve_the_paper_2d_maze(agent):
     """The paper's 20 x 20 maze with random start and target, the CLI's defaults."""
     result = man.train(lambda: envs.MazeEnv(2), agent=agent, steps=20_000, eval_every=0, seed=0)
     assert result.final.success_rate >= 0.9, result.final
+
+
+@pytest.mark.slow
+def test_branch_agent_solves_a_small_2d_maze():
+    """The ablation without the enriched state: the 2-D maze's axes are independent, so
+    independent heads suffice (measured: 0.87 after 6k steps, MAN 0.99)."""
+    result = man.train(lambda: envs.MazeEnv(2, size=7, max_steps=20), agent="branch", steps=6_000,
+                       eval_every=0, eval_episodes=100, learning_starts=500, eps_decay_steps=3_000,
+                       hidden=(64, 64), seed=0)
+    assert result.final.success_rate >= 0.8, result.final
