@@ -22,10 +22,12 @@ import os
 import platform
 import signal
 import statistics
+import subprocess
 import sys
 import time
 from collections import deque
 from pathlib import Path
+from typing import NamedTuple
 
 import gymnasium as gym
 import torch
@@ -580,6 +582,385 @@ def report(
             writer = csv.writer(f)
             writer.writerow(["game", *columns, "our_agent_steps"])
             writer.writerows(rows)
+
+
+# ---------------------------------------------------------------------------------------------
+# man compare, man plot
+# ---------------------------------------------------------------------------------------------
+
+# the options of 'man compare' that name a grid axis; every other 'man train' option given to
+# it goes to every run unchanged
+COMPARE_OWNS = ("env", "agent", "target", "seed", "dims", "game", "lr", "steps", "out", "force", "quiet", "resume")
+
+
+def comma_list(text: str | None, kind, option: str) -> list | None:
+    """``"2,3,4"`` -> ``[2, 3, 4]``; None stays None."""
+    if text is None:
+        return None
+    try:
+        values = [kind(item) for item in text.split(",")]
+    except ValueError:
+        fail(f"{option} {text!r} is not a comma-separated list of {kind.__name__} values")
+    return values
+
+
+class Job(NamedTuple):
+    """One run of a comparison: its folder and the 'man train' arguments that make it."""
+
+    name: str
+    run_dir: Path
+    args: list[str]
+    steps: int
+    cost: float  # for the order: the dearest runs start first
+
+
+def train_params(args: list[str]) -> dict:
+    """The options that ``args`` give to 'man train', parsed by its own parser (so a bad option
+    is the same usage error as there), as {name: value} of those typed."""
+    command = typer.main.get_command(app).commands["train"]
+    try:
+        ctx = command.make_context("train", list(args))
+    except ClickException as error:
+        fail(f"{error.format_message()} (in the options given to every run)")
+    return {name: value.value if isinstance(value, enum.Enum) else value for name, value in ctx.params.items()
+            if ctx.get_parameter_source(name).name != "DEFAULT"}
+
+
+def recorded_value(record: dict, name: str):
+    if name == "hidden":
+        return ",".join(map(str, record["hidden"]))
+    return record[name] if name in record else record.get("env_kwargs", {}).get(name)
+
+
+def finished_run(job: Job) -> bool:
+    """Whether ``job.run_dir`` holds this run, finished. A finished run made with other
+    settings is a usage error: its folder would be overwritten only with --force."""
+    if not (job.run_dir / "summary.json").is_file() or not (job.run_dir / "config.json").is_file():
+        return False
+    record = json.loads((job.run_dir / "config.json").read_text())
+    for name, value in train_params(job.args).items():
+        if name in ("env", "out", "force", "quiet"):
+            continue
+        if recorded_value(record, name) != value:
+            fail(f"{job.run_dir} holds a finished run with {name} = {recorded_value(record, name)!r}, not {value!r}; "
+                 "choose another --out, or --force to run it again")
+    return True
+
+
+def run_step(run_dir: Path) -> int:
+    """The step of a run in progress: the first field of the last line of its metrics.csv."""
+    try:
+        with open(run_dir / "metrics.csv", "rb") as f:
+            f.seek(max(0, f.seek(0, os.SEEK_END) - 512))
+            lines = f.read().decode(errors="replace").splitlines()
+        return int(lines[-2 if len(lines) > 1 and not lines[-1].strip() else -1].split(",")[0])
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+def result_line(run_dir: Path) -> str:
+    summary = json.loads((run_dir / "summary.json").read_text())
+    record = json.loads((run_dir / "config.json").read_text())
+    parts = [f"return {summary['mean_return']:.1f}"]
+    means = [key for key in summary if key.startswith("mean_") and key != "mean_return"]
+    parts += [f"{key[5:]} {summary[key]:.2f}" for key in means] or [f"success {summary['success_rate']:.0%}"]
+    return f"{' · '.join(parts)} · {summary['wall_s']:.0f} s ({record['steps']:,} steps)"
+
+
+def run_jobs(jobs: list[Job], workers: int, quiet: bool) -> list[Job]:
+    """Run the jobs as 'man train' processes, ``workers`` at a time, dearest first, with a
+    progress bar per run and one for all; returns the jobs that failed. Each run's output
+    goes to RUN_DIR/train.log."""
+    pending = deque(sorted(jobs, key=lambda job: -job.cost))
+    active: dict[str, tuple] = {}  # name -> (process, task, log file, job)
+    failed = []
+    progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                        TimeRemainingColumn(), console=console, disable=quiet)
+    overall = progress.add_task("runs", total=len(jobs))
+    command = [sys.executable, str(Path(__file__).resolve()), "train"]  # this very man, whatever the cwd
+    try:
+        with progress:
+            while pending or active:
+                while pending and len(active) < workers:
+                    job = pending.popleft()
+                    job.run_dir.mkdir(parents=True, exist_ok=True)
+                    log = open(job.run_dir / "train.log", "w")
+                    process = subprocess.Popen([*command, *job.args], stdout=log, stderr=subprocess.STDOUT)
+                    active[job.name] = (process, progress.add_task(job.name, total=job.steps), log, job)
+                for name, (process, task, log, job) in list(active.items()):
+                    progress.update(task, completed=run_step(job.run_dir))
+                    if process.poll() is None:
+                        continue
+                    log.close()
+                    progress.remove_task(task)
+                    progress.advance(overall)
+                    del active[name]
+                    if process.returncode == 0 and (job.run_dir / "summary.json").is_file():
+                        progress.console.print(f"[green]✓[/] {name}: {result_line(job.run_dir)}")
+                    else:
+                        failed.append(job)
+                        last = ((job.run_dir / "train.log").read_text().strip().splitlines() or [""])[-1]
+                        progress.console.print(f"[red]✗[/] {name} failed (exit {process.returncode}): {last}")
+                time.sleep(0.25)
+    except KeyboardInterrupt:  # the runs got the Ctrl-C too: each saves a checkpoint and stops
+        for process, *_ in active.values():
+            process.wait()
+        typer.echo(f"interrupted; {len(active) + len(pending)} runs unfinished. The same command goes on "
+                   "(finished runs are kept, unfinished ones start over)", err=True)
+        raise typer.Exit(130)
+    return failed
+
+
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def compare(
+    ctx: typer.Context,
+    env: str = typer.Argument(..., help="maze, stack, atari, or any gymnasium id."),
+    agents: str = typer.Option("man,dqn,ddqn", help="Agents, comma-separated: man, dqn, ddqn, branch."),
+    targets: str = typer.Option(None, help="MAN's target readings, comma-separated (default: paper); the other agents have one."),
+    seeds: int = typer.Option(3, min=1, help="Seeds 0..N-1 of every pairing."),
+    dims: str = typer.Option(None, help="Maze dimensions, comma-separated (maze only)."),
+    game: str = typer.Option(None, help="Atari games, comma-separated (atari only)."),
+    lr: str = typer.Option(None, help="Learning rates, comma-separated: a sweep (default: the env's)."),
+    steps: int = typer.Option(None, min=1, help="Environment steps of every run (default: the env's)."),
+    jobs: int = typer.Option(os.cpu_count() or 1, min=1, help="Runs at once, one process each (default: the cores)."),
+    out: Path = typer.Option(None, help="Folder of the runs, figures and summary (default: runs/compare-ENV)."),
+    force: bool = typer.Option(False, "--force", help="Run again the runs that DIR already holds."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
+):
+    """Run every pairing of agents, seeds, dimensions and learning rates as ordinary run folders
+    under --out, in parallel; then draw the figures and the summary table ('man plot').
+
+    Any other 'man train' option (e.g. --eval-episodes 50) is passed to every run. Finished
+    runs in --out are reused, so the same command resumes an interrupted comparison.
+    """
+    extra = list(ctx.args)
+    owned = [arg for arg in extra if arg.startswith("--") and arg[2:].split("=")[0].replace("-", "_") in COMPARE_OWNS]
+    if owned:
+        fail(f"{owned[0]} is not a 'man train' option here: compare sets it for each run (see 'man compare --help')")
+    agent_list = comma_list(agents, str, "--agents")
+    for name in agent_list:
+        if name not in man.AGENTS:
+            fail(f"--agents: unknown agent {name!r}; choose from {', '.join(man.AGENTS)}")
+    target_list = comma_list(targets, str, "--targets")
+    for name in target_list or ():
+        if name not in man.TARGETS:
+            fail(f"--targets: unknown target {name!r}; choose from {', '.join(man.TARGETS)}")
+    dims_list, game_list, lr_list = comma_list(dims, int, "--dims"), comma_list(game, str, "--game"), comma_list(lr, float, "--lr")
+    if dims_list is not None and env != "maze":
+        fail("--dims only applies to 'man compare maze'")
+    if game_list is not None and env != "atari":
+        fail("--game only applies to 'man compare atari'")
+    out = out or Path("runs") / f"compare-{env}"
+    run_steps = steps or ENV_DEFAULTS.get(env, man.Config)().steps
+    grid = []
+    for d in dims_list or [None]:
+        for g in game_list or [None]:
+            for a in agent_list:
+                for t in (target_list or [None]) if a == "man" else [None]:
+                    for rate in lr_list or [None]:
+                        for s in range(seeds):
+                            grid.append((d, g, a, t, rate, s))
+    jobs_all = []
+    for d, g, a, t, rate, s in grid:
+        parts = [env.replace("/", "_").replace(":", "_"), *([f"{d}d"] if d is not None else []),
+                 *([g] if g is not None else []), a, *([t] if t is not None else []),
+                 *([f"lr{rate:g}"] if rate is not None else []), f"s{s}"]
+        name = "-".join(parts)
+        args = [env, "--agent", a, "--seed", str(s), "--out", str(out / name), "--force", "--quiet",
+                *(["--dims", str(d)] if d is not None else []), *(["--game", g] if g is not None else []),
+                *(["--target", t] if t is not None else []), *(["--lr", repr(rate)] if rate is not None else []),
+                *(["--steps", str(steps)] if steps is not None else []), *extra]
+        jobs_all.append(Job(name, out / name, args, run_steps, cost=(d or 1) * (1.5 if a in ("man", "branch") else 1)))
+    train_params(jobs_all[0].args)  # a bad option fails here, once, not in every run
+    to_run = jobs_all if force else [job for job in jobs_all if not finished_run(job)]
+    reused = len(jobs_all) - len(to_run)
+    console.print(f"[bold]man compare {env}[/]: {len(jobs_all)} runs in {out}"
+                  + (f" ({reused} finished before, reused)" if reused else "")
+                  + (f", {min(jobs, len(to_run))} at a time" if to_run else ""))
+    failed = run_jobs(to_run, jobs, quiet) if to_run else []
+    finished = [job.run_dir for job in jobs_all if job not in failed]
+    if finished:
+        draw_comparison(finished, out)
+    if failed:
+        typer.echo(f"man compare: {len(failed)} of {len(jobs_all)} runs failed; see train.log in their folders: "
+                   + ", ".join(job.name for job in failed), err=True)
+        raise typer.Exit(1)
+
+
+def find_runs(paths: list[Path]) -> list[Path]:
+    """Finished run folders: each path is one, or a folder of them (one level down)."""
+    runs = []
+    for path in paths:
+        if (path / "config.json").is_file():
+            runs.append(path)
+        elif path.is_dir():
+            runs += sorted(child for child in path.iterdir() if (child / "config.json").is_file())
+        else:
+            fail(f"{path} is not a run folder or a folder of runs")
+    finished = [run for run in runs if (run / "summary.json").is_file() and (run / "eval.csv").is_file()]
+    if not finished:
+        fail(f"no finished run folder (config.json, eval.csv, summary.json) in {', '.join(map(str, paths))}")
+    skipped = len(runs) - len(finished)
+    if skipped:
+        console.print(f"[yellow]{skipped} unfinished run folders left out[/]")
+    return finished
+
+
+class RunRecord(NamedTuple):
+    run_dir: Path
+    config: dict
+    summary: dict
+    evals: list[dict]  # eval.csv rows, numbers
+
+
+def read_record(run_dir: Path) -> RunRecord:
+    with open(run_dir / "eval.csv", newline="") as f:
+        evals = [{key: float(value) for key, value in row.items() if value != ""} for row in csv.DictReader(f)]
+    return RunRecord(run_dir, json.loads((run_dir / "config.json").read_text()),
+                     json.loads((run_dir / "summary.json").read_text()), evals)
+
+
+# settings that never make two runs different curves
+NOT_A_SETTING = ("seed", "device", "threads", "checkpoint_every", "versions", "env_id", "eval_env_kwargs")
+
+
+def panel_title(config: dict, varying: set[str]) -> str:
+    """``maze 4-D``, ``atari Boxing``, ``stack``; other env options only where they vary."""
+    kwargs = config.get("env_kwargs", {})
+    title = config["env"] + (f" {kwargs['dims']}-D" if "dims" in kwargs else "") + (f" {kwargs['game']}" if "game" in kwargs else "")
+    return title + "".join(f", {k.replace('_', ' ')} {v}" for k, v in kwargs.items() if k in varying - {"dims", "game"})
+
+
+def metric_label(metric: str) -> str:
+    """eval.csv's column -> the figure's name: ``mean_return`` -> ``return``, ``success_rate``
+    -> ``success``, ``mean_height`` -> ``height``."""
+    return "success" if metric == "success_rate" else metric.removeprefix("mean_")
+
+
+def curve_label(config: dict, varying: list[str]) -> str:
+    """The agent, and the settings that tell this curve from the others of its panel."""
+    label = config["agent"].upper()
+    for name in varying:
+        if name == "target" and config["agent"] == "man":
+            label += f" {config['target']}"
+        elif name not in ("agent", "target"):
+            value = config[name]
+            label += f" {name.replace('_', ' ')} {','.join(map(str, value)) if isinstance(value, list) else f'{value:g}' if isinstance(value, float) else value}"
+    return label
+
+
+def mean_std(values: list[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation (0 for one value)."""
+    return statistics.mean(values), statistics.stdev(values) if len(values) > 1 else 0.0
+
+
+def format_mean_std(metric: str, values: tuple[float, float]) -> str:
+    mean, std = values
+    return f"{mean:.0%} ± {std:.0%}" if metric == "success_rate" else f"{mean:.2f} ± {std:.2f}"
+
+
+def varying_settings(members: list[RunRecord]) -> list[str]:
+    """The settings in which the runs of one panel differ (``target`` among MAN runs only:
+    the other agents record it but do not use it)."""
+    varying = []
+    for name in members[0].config:
+        used = [r for r in members if name != "target" or r.config["agent"] == "man"]
+        if name not in NOT_A_SETTING and len({json.dumps(r.config.get(name)) for r in used}) > 1:
+            varying.append(name)
+    return varying
+
+
+def draw_comparison(run_dirs: list[Path], out: Path):
+    """The figures and the summary of a comparison: one PNG per evaluation metric (return,
+    then success or the env's episode metrics), a panel per env setting (the maze's
+    dimensions), a curve per agent setting with mean ± std over seeds; summary.csv and a
+    rich table of the final evaluations."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = [read_record(run_dir) for run_dir in run_dirs]
+    records.sort(key=lambda r: (r.config["env"], r.config.get("env_kwargs", {}).get("dims", 0),
+                                man.AGENTS.index(r.config["agent"]), r.config["target"], r.config["lr"]))
+    env_options = {k for r in records for k in r.config.get("env_kwargs", {})}
+    varying_env = {k for k in env_options if len({json.dumps(r.config.get("env_kwargs", {}).get(k)) for r in records}) > 1}
+    panels: dict[str, list[RunRecord]] = {}
+    for record in records:
+        panels.setdefault(panel_title(record.config, varying_env), []).append(record)
+    groups: dict[tuple[str, str], list[RunRecord]] = {}  # (panel, curve) -> the seeds
+    for title, members in panels.items():
+        varying = varying_settings(members)
+        for record in members:
+            groups.setdefault((title, curve_label(record.config, varying)), []).append(record)
+    columns = [key for key in records[0].evals[0] if key not in ("step", "episodes")]
+    metrics = ["mean_return", *[key for key in columns if key.startswith("mean_") and key != "mean_return"]]
+    if len(metrics) == 1:
+        metrics.append("success_rate")
+    labels = list(dict.fromkeys(curve for _, curve in groups))  # in the order of man.AGENTS
+    colours = {label: f"C{i % 10}" for i, label in enumerate(labels)}
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for metric in metrics:
+        name = metric_label(metric)
+        columns_n = min(len(panels), 5)
+        rows_n = math.ceil(len(panels) / columns_n)
+        fig, axes = plt.subplots(rows_n, columns_n, figsize=(4.2 * columns_n, 3.4 * rows_n), squeeze=False)
+        for axis, title in zip(axes.flat, panels):
+            for (panel, curve), members in groups.items():
+                if panel != title:
+                    continue
+                steps = sorted({row["step"] for m in members for row in m.evals})
+                at = [[row[metric] for m in members for row in m.evals if row["step"] == step and metric in row] for step in steps]
+                points = [(step, *mean_std(v)) for step, v in zip(steps, at) if v]
+                x, mean, std = (list(column) for column in zip(*points))
+                axis.plot(x, mean, color=colours[curve], label=f"{curve} (n={len(members)})")
+                axis.fill_between(x, [m - s for m, s in zip(mean, std)], [m + s for m, s in zip(mean, std)],
+                                  color=colours[curve], alpha=0.2, linewidth=0)
+            axis.set(title=title, xlabel="environment steps", ylabel=f"evaluation {name.replace('_', ' ')}")
+            axis.legend(fontsize="small")
+        for axis in list(axes.flat)[len(panels):]:
+            axis.set_visible(False)
+        fig.suptitle(f"{name.replace('_', ' ')} of the evaluations, mean ± std over seeds")
+        fig.tight_layout()
+        fig.savefig(out / f"{name}.png", dpi=110)
+        plt.close(fig)
+        written.append(f"{name}.png")
+
+    table = Table(title="Final evaluation, mean ± std over seeds", title_justify="left")
+    for column in ("env", "agent", "seeds", *map(metric_label, metrics), "return (all evaluations)", "wall s per run"):
+        table.add_column(column, justify="left" if column in ("env", "agent") else "right")
+    header = ["env", "agent", "seeds", "steps"]
+    for metric in [*metrics, "auc_return"]:
+        header += [f"{metric}_mean", f"{metric}_std"]
+    header += ["wall_s_mean", "wall_s_total"]
+    rows = []
+    for (panel, curve), members in groups.items():
+        finals = [mean_std([m.summary.get(metric, math.nan) for m in members]) for metric in metrics]
+        auc = mean_std([statistics.mean(row["mean_return"] for row in m.evals) for m in members])
+        walls = [m.summary["wall_s"] for m in members]
+        table.add_row(panel, curve, str(len(members)), *(format_mean_std(m, ms) for m, ms in zip(metrics, finals)),
+                      format_mean_std("mean_return", auc), f"{statistics.mean(walls):.0f}")
+        rows.append([panel, curve, len(members), members[0].summary["steps"],
+                     *(round(x, 4) for ms in [*finals, auc] for x in ms), round(statistics.mean(walls), 1), round(sum(walls), 1)])
+    with open(out / "summary.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(header)
+        writer.writerows(rows)
+    console.print(table)
+    total = sum(m.summary["wall_s"] for m in records)
+    console.print(f"{len(records)} runs, {total / 60:.1f} core-minutes of training; wrote "
+                  f"{', '.join(str(out / name) for name in [*written, 'summary.csv'])}")
+
+
+@app.command("plot")
+def plot_runs(
+    run_dirs: list[Path] = typer.Argument(..., help="Run folders, or folders of them (e.g. a 'man compare' --out)."),
+    out: Path = typer.Option(None, help="Folder for the figures and summary.csv (default: the runs' common folder)."),
+):
+    """Draw the figures and the summary table of 'man compare' from existing run folders."""
+    runs = find_runs(run_dirs)
+    draw_comparison(runs, out or Path(os.path.commonpath([run.resolve() for run in runs])))
 
 
 # ---------------------------------------------------------------------------------------------

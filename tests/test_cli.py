@@ -202,3 +202,61 @@ def test_bad_eval_options_are_one_line_and_exit_2(args, run_dir):
     result = man_("eval", run_dir, *args)
     assert result.exit_code == 2, result.output
     assert "Traceback" not in result.output and len(result.stderr.strip().splitlines()) == 1
+
+
+TINY = ["--steps", "300", "--learning-starts", "100", "--eval-every", "100", "--eval-episodes", "3",
+        "--hidden", "16"]
+
+
+@pytest.fixture(scope="module")
+def comparison(tmp_path_factory):
+    out = tmp_path_factory.mktemp("compare")
+    result = man_("compare", "maze", "--dims", "2,3", "--agents", "man,branch", "--seeds", 2, "--out", out, *TINY)
+    assert result.exit_code == 0, result.output
+    return out, result.output
+
+
+def test_compare_runs_every_pairing_as_a_run_folder(comparison):
+    out, output = comparison
+    names = [f"maze-{d}d-{a}-s{s}" for d in (2, 3) for a in ("man", "branch") for s in (0, 1)]
+    for name in names:
+        config = json.loads((out / name / "config.json").read_text())
+        assert (config["env_kwargs"]["dims"], config["agent"], config["seed"]) == (int(name[5]), name.split("-")[2], int(name[-1]))
+        assert config["steps"] == 300 and config["hidden"] == [16]
+        assert (out / name / "summary.json").is_file()
+    assert {"return.png", "success.png", "summary.csv"} <= {p.name for p in out.iterdir()}
+    with open(out / "summary.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["env"], r["agent"], r["seeds"]) for r in rows] == [
+        ("maze 2-D", "MAN", "2"), ("maze 2-D", "BRANCH", "2"), ("maze 3-D", "MAN", "2"), ("maze 3-D", "BRANCH", "2")]
+    finals = [json.loads((out / f"maze-2d-man-s{s}" / "summary.json").read_text())["mean_return"] for s in (0, 1)]
+    assert float(rows[0]["mean_return_mean"]) == pytest.approx(sum(finals) / 2, abs=1e-3)
+    assert "8 runs" in output
+
+
+def test_compare_reuses_finished_runs_and_plot_redraws(comparison):
+    out, _ = comparison
+    before = (out / "maze-2d-man-s0" / "summary.json").stat().st_mtime_ns
+    (out / "return.png").unlink()
+    again = man_("compare", "maze", "--dims", "2,3", "--agents", "man,branch", "--seeds", 2, "--out", out, *TINY)
+    assert again.exit_code == 0, again.output
+    assert "8 finished before, reused" in " ".join(again.output.split())
+    assert (out / "maze-2d-man-s0" / "summary.json").stat().st_mtime_ns == before
+    (out / "return.png").unlink()
+    redraw = man_("plot", out)
+    assert redraw.exit_code == 0, redraw.output
+    assert (out / "return.png").is_file()
+    other = man_("compare", "maze", "--dims", "2", "--agents", "man", "--seeds", 1, "--out", out, *TINY[2:], "--steps", 400)
+    assert other.exit_code == 2 and "steps = 300, not 400" in other.output
+
+
+@pytest.mark.parametrize("args, message", [
+    (["stack", "--dims", "2,3"], "--dims only applies to 'man compare maze'"),
+    (["maze", "--agents", "man,sarsa"], "unknown agent 'sarsa'"),
+    (["maze", "--seed", "3"], "--seed is not a 'man train' option here"),
+    (["maze", "--no-such-option", "1"], "No such option"),
+])
+def test_compare_refuses_bad_options(tmp_path, args, message):
+    result = man_("compare", *args, "--out", tmp_path / "c")
+    assert result.exit_code == 2 and message in result.output, result.output
+    assert not (tmp_path / "c").exists()
