@@ -905,7 +905,8 @@ def draw_comparison(run_dirs: list[Path], out: Path):
         name = metric_label(metric)
         columns_n = min(len(panels), 5)
         rows_n = math.ceil(len(panels) / columns_n)
-        fig, axes = plt.subplots(rows_n, columns_n, figsize=(4.2 * columns_n, 3.4 * rows_n), squeeze=False)
+        fig, axes = plt.subplots(rows_n, columns_n, figsize=(4.2 * columns_n + 2.5, 3.4 * rows_n),
+                                 squeeze=False, layout="constrained")
         for axis, title in zip(axes.flat, panels):
             for (panel, curve), members in groups.items():
                 if panel != title:
@@ -914,15 +915,15 @@ def draw_comparison(run_dirs: list[Path], out: Path):
                 at = [[row[metric] for m in members for row in m.evals if row["step"] == step and metric in row] for step in steps]
                 points = [(step, *mean_std(v)) for step, v in zip(steps, at) if v]
                 x, mean, std = (list(column) for column in zip(*points))
-                axis.plot(x, mean, color=colours[curve], label=f"{curve} (n={len(members)})")
+                axis.plot(x, mean, color=colours[curve], label=curve)
                 axis.fill_between(x, [m - s for m, s in zip(mean, std)], [m + s for m, s in zip(mean, std)],
                                   color=colours[curve], alpha=0.2, linewidth=0)
             axis.set(title=title, xlabel="environment steps", ylabel=f"evaluation {name.replace('_', ' ')}")
-            axis.legend(fontsize="small")
         for axis in list(axes.flat)[len(panels):]:
             axis.set_visible(False)
+        handles = {label: handle for axis in axes.flat for handle, label in zip(*axis.get_legend_handles_labels())}
+        fig.legend(handles.values(), handles.keys(), loc="outside right upper", fontsize="small")  # every panel's curves
         fig.suptitle(f"{name.replace('_', ' ')} of the evaluations, mean ± std over seeds")
-        fig.tight_layout()
         fig.savefig(out / f"{name}.png", dpi=110)
         plt.close(fig)
         written.append(f"{name}.png")

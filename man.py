@@ -830,8 +830,9 @@ class Config:
     shared_torso: bool = False
     """One torso for all sub-action heads: a Nature CNN for frames, the first hidden layer
     for flat observations (``branch`` always shares)."""
-    lr: float = 1e-3
-    """Adam learning rate (the authors' MAN maze code: 1e-3)."""
+    lr: float = 1e-4
+    """Adam learning rate: the best of a sweep over 3e-5..3e-3 for all four agents on the 4-D
+    maze (REPRODUCTION.md). The authors' maze code: 1e-3 for MAN, 1e-5 for DQN."""
     adam_eps: float = 1e-8
     """Adam's ε (PyTorch's default; Atari: 1.5e-4)."""
     gamma: float = 0.99
