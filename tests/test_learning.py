@@ -51,10 +51,12 @@ def test_untrained_tabular_agent_fails_the_maze():
 
 
 def test_deep_man_solves_a_small_2d_maze():
-    """Random start and target on a 7 x 7 grid; greedy success over 100 held-out episodes."""
+    """Random start and target on a 7 x 7 grid; greedy success over 100 held-out episodes.
+    A budget of its own: lr 1e-3 learns this small maze within 6k steps, the default 1e-4
+    (chosen for 30k steps on larger mazes) does not."""
     result = man.train(lambda: envs.MazeEnv(2, size=7, max_steps=20), agent="man", steps=6_000,
                        eval_every=0, eval_episodes=100, learning_starts=500, eps_decay_steps=3_000,
-                       hidden=(64, 64), seed=0)
+                       hidden=(64, 64), lr=1e-3, seed=0)
     assert result.final.success_rate >= 0.9, result.final
 
 
@@ -72,5 +74,5 @@ def test_branch_agent_solves_a_small_2d_maze():
     independent heads suffice (measured: 0.87 after 6k steps, MAN 0.99)."""
     result = man.train(lambda: envs.MazeEnv(2, size=7, max_steps=20), agent="branch", steps=6_000,
                        eval_every=0, eval_episodes=100, learning_starts=500, eps_decay_steps=3_000,
-                       hidden=(64, 64), seed=0)
+                       hidden=(64, 64), lr=1e-3, seed=0)
     assert result.final.success_rate >= 0.8, result.final
