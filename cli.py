@@ -16,6 +16,7 @@ import csv
 import dataclasses
 import enum
 import importlib.util
+import itertools
 import json
 import math
 import os
@@ -652,8 +653,9 @@ def run_step(run_dir: Path) -> int:
     try:
         with open(run_dir / "metrics.csv", "rb") as f:
             f.seek(max(0, f.seek(0, os.SEEK_END) - 512))
-            lines = f.read().decode(errors="replace").splitlines()
-        return int(lines[-2 if len(lines) > 1 and not lines[-1].strip() else -1].split(",")[0])
+            text = f.read().decode(errors="replace")
+        complete = text[: text.rfind("\n")].splitlines()  # the last line may be half written
+        return int(complete[-1].split(",")[0])
     except (OSError, ValueError, IndexError):
         return 0
 
@@ -752,14 +754,11 @@ def compare(
         fail("--game only applies to 'man compare atari'")
     out = out or Path("runs") / f"compare-{env}"
     run_steps = steps or ENV_DEFAULTS.get(env, man.Config)().steps
-    grid = []
-    for d in dims_list or [None]:
-        for g in game_list or [None]:
-            for a in agent_list:
-                for t in (target_list or [None]) if a == "man" else [None]:
-                    for rate in lr_list or [None]:
-                        for s in range(seeds):
-                            grid.append((d, g, a, t, rate, s))
+    # every pairing; the target readings are MAN's only
+    grid = [(d, g, a, t, rate, s)
+            for d, g, a in itertools.product(dims_list or [None], game_list or [None], agent_list)
+            for t in (target_list or [None] if a == "man" else [None])
+            for rate, s in itertools.product(lr_list or [None], range(seeds))]
     jobs_all = []
     for d, g, a, t, rate, s in grid:
         parts = [env.replace("/", "_").replace(":", "_"), *([f"{d}d"] if d is not None else []),
@@ -898,14 +897,16 @@ def draw_comparison(run_dirs: list[Path], out: Path):
     if len(metrics) == 1:
         metrics.append("success_rate")
     labels = list(dict.fromkeys(curve for _, curve in groups))  # in the order of man.AGENTS
-    colours = {label: f"C{i % 10}" for i, label in enumerate(labels)}
+    palette = plt.get_cmap("tab10" if len(labels) <= 10 else "tab20").colors
+    colours = {label: palette[i % len(palette)] for i, label in enumerate(labels)}
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for metric in metrics:
         name = metric_label(metric)
         columns_n = min(len(panels), 5)
         rows_n = math.ceil(len(panels) / columns_n)
-        fig, axes = plt.subplots(rows_n, columns_n, figsize=(4.2 * columns_n + 2.5, 3.4 * rows_n),
+        height = max(3.4 * rows_n, 0.8 + 0.2 * len(labels))  # room for the legend
+        fig, axes = plt.subplots(rows_n, columns_n, figsize=(4.2 * columns_n + 2.5, height),
                                  squeeze=False, layout="constrained")
         for axis, title in zip(axes.flat, panels):
             for (panel, curve), members in groups.items():
