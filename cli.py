@@ -612,7 +612,7 @@ class Job(NamedTuple):
     run_dir: Path
     args: list[str]
     steps: int
-    cost: float  # for the order: the dearest runs start first
+    cost: float  # a rough guess, for the order: the larger mazes first, MAN and branch before the flat agents
 
 
 def train_params(args: list[str]) -> dict:
@@ -670,7 +670,7 @@ def result_line(run_dir: Path) -> str:
 
 
 def run_jobs(jobs: list[Job], workers: int, quiet: bool) -> list[Job]:
-    """Run the jobs as 'man train' processes, ``workers`` at a time, dearest first, with a
+    """Run the jobs as 'man train' processes, ``workers`` at a time, by ``cost``, with a
     progress bar per run and one for all; returns the jobs that failed. Each run's output
     goes to RUN_DIR/train.log."""
     pending = deque(sorted(jobs, key=lambda job: -job.cost))
