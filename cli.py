@@ -28,7 +28,7 @@ import sys
 import time
 from collections import deque
 from pathlib import Path
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import gymnasium as gym
 import torch
@@ -858,13 +858,18 @@ def format_mean_std(metric: str, values: tuple[float, float]) -> str:
     return f"{mean:.0%} ± {std:.0%}" if metric == "success_rate" else f"{mean:.2f} ± {std:.2f}"
 
 
+def differs(records: list[RunRecord], value: Callable[[RunRecord], object]) -> bool:
+    """Whether ``value(record)`` is not the same for all the records."""
+    return len({json.dumps(value(r)) for r in records}) > 1
+
+
 def varying_settings(members: list[RunRecord]) -> list[str]:
     """The settings in which the runs of one panel differ (``target`` among MAN runs only:
     the other agents record it but do not use it)."""
     varying = []
     for name in members[0].config:
         used = [r for r in members if name != "target" or r.config["agent"] == "man"]
-        if name not in NOT_A_SETTING and len({json.dumps(r.config.get(name)) for r in used}) > 1:
+        if name not in NOT_A_SETTING and differs(used, lambda r: r.config.get(name)):
             varying.append(name)
     return varying
 
@@ -883,7 +888,7 @@ def draw_comparison(run_dirs: list[Path], out: Path):
     records.sort(key=lambda r: (r.config["env"], r.config.get("env_kwargs", {}).get("dims", 0),
                                 man.AGENTS.index(r.config["agent"]), r.config["target"], r.config["lr"]))
     env_options = {k for r in records for k in r.config.get("env_kwargs", {})}
-    varying_env = {k for k in env_options if len({json.dumps(r.config.get("env_kwargs", {}).get(k)) for r in records}) > 1}
+    varying_env = {k for k in env_options if differs(records, lambda r: r.config.get("env_kwargs", {}).get(k))}
     panels: dict[str, list[RunRecord]] = {}
     for record in records:
         panels.setdefault(panel_title(record.config, varying_env), []).append(record)
