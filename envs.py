@@ -26,18 +26,25 @@ class MazeEnv(gym.Env):
 
     - Observation: ``(position, target)``, each coordinate scaled from ``[0, size-1]`` to
       ``[-1, 1]``, float32, shape ``(2 dims,)``. The authors feed raw integers; centred inputs
-      learn far better (FACTS §4).
+      learn far better (README, *Defaults that depart from the paper*).
     - Action: ``MultiDiscrete([3] * dims)``; sub-action k = 0, 1, 2 moves axis k by -1, 0, +1.
     - Reward: +100 on reaching the target (terminated, ``info["is_success"] = True``); -10 for
       a move that would leave the grid (terminated, the position unchanged); otherwise the
-      decrease of the Manhattan distance to the target.
+      decrease of the Manhattan distance to the target (``reward="distance"``, the paper's).
+      This shaping is additive over the axes, so the myopic policy is optimal and γ = 0
+      solves the maze. ``reward="sparse"`` gives 0 instead: only bootstrapping carries the
+      +100 back to the start, as in the bootstrapping learning tests.
     - Truncated after ``max_steps`` steps (``info["is_success"] = False``).
     - Start and target are drawn per episode from the env's seeded RNG, distinct, unless given.
     """
 
     metadata = {"render_modes": []}
 
-    def __init__(self, dims=2, size=20, max_steps=40, start=None, target=None):
+    REWARDS = ("distance", "sparse")
+
+    def __init__(self, dims=2, size=20, max_steps=40, start=None, target=None, reward="distance"):
+        if reward not in self.REWARDS:
+            raise ValueError(f"reward must be one of {', '.join(self.REWARDS)}, not {reward!r}")
         if int(dims) < 1:
             raise ValueError(f"dims must be at least 1, not {dims}")
         if int(size) < 2:
@@ -45,6 +52,7 @@ class MazeEnv(gym.Env):
         if int(max_steps) < 1:
             raise ValueError(f"max_steps must be at least 1, not {max_steps}")
         self.dims, self.size, self.max_steps = int(dims), int(size), int(max_steps)
+        self.reward = reward
         self.fixed_start, self.fixed_target = self._cell(start, "start"), self._cell(target, "target")
         if self.fixed_start is not None and self.fixed_target is not None and np.array_equal(
             self.fixed_start, self.fixed_target
@@ -102,7 +110,8 @@ class MazeEnv(gym.Env):
             before = self.distance()
             self.position = moved
             success = bool(np.array_equal(self.position, self.target))
-            reward = 100.0 if success else float(before - self.distance())
+            shaping = float(before - self.distance()) if self.reward == "distance" else 0.0
+            reward = 100.0 if success else shaping
             terminated = success
         truncated = not terminated and self.t >= self.max_steps
         return self._obs(), reward, terminated, truncated, {"is_success": success}
@@ -139,14 +148,14 @@ def block_columns(block_type, position):
 def bumpiness(heights):
     """How uneven an outline is: the sum of ``|h[c+1] - h[c]|`` over neighbouring columns.
 
-    This is the authors' definition (their code, FACTS §2). The paper's text (§V-B) says
+    This is the authors' definition (their published code). The paper's text (§V-B) says
     bumpiness is "calculated by the variance of the outline"; no variance is computed anywhere.
     """
     return float(np.abs(np.diff(np.asarray(heights, dtype=np.float64))).sum())
 
 
 def stack_reward(before, after, columns):
-    """The reward of one placement, ``B - H - L - O`` (§V-B; the terms are the authors', FACTS §2).
+    """The reward of one placement, ``B - H - L - O`` (§V-B; the terms are those of the authors' code).
 
     ``before``, ``after``: the 16 outline heights (block units) before and after the drop;
     ``columns``: the columns the block was dropped over (:func:`block_columns`).
@@ -186,7 +195,7 @@ class StackEnv(gym.Env):
     """Block stacking (Section V-B): place a pool of blocks on a table, as flat and low as possible.
 
     The authors' PyBullet only draws: their blocks have a fixed base and the heights come from
-    arithmetic (FACTS §2). Here PyBullet simulates: each block is dropped just above what lies
+    arithmetic. Here PyBullet simulates: each block is dropped just above what lies
     under it, falls, lands, and may slide, topple or fall off the table; the outline is then
     read back from the simulation with rays. A wide block bridging columns of unequal height
     rests on the highest and leaves holes under it, as in the authors' arithmetic, but a block
@@ -564,7 +573,7 @@ gym.register(id="man/Stack-v0", entry_point="envs:StackEnv")
 # ---------------------------------------------------------------------------------------------
 
 # (random, human) scores of Mnih et al. 2015 (Nature, Extended Data Table 2), which van Hasselt
-# et al. 2016 and the paper's Table I normalise with (FACTS §3). Later papers use another
+# et al. 2016 and the paper's Table I normalise with (Mnih et al. 2015, Extended Data Table 2). Later papers use another
 # human set (the "Atari-57" one, e.g. Boxing 12.1): do not mix the two.
 ATARI_SCORES = {
     "Boxing": (0.1, 4.3),
@@ -638,7 +647,7 @@ class JoystickFire(gym.ActionWrapper):
         self.action_space = spaces.MultiDiscrete([len(JOYSTICK), 2])
 
     def action(self, action):
-        """``(joystick d, fire f)`` -> ALE index (the authors' mapping, FACTS §2):
+        """``(joystick d, fire f)`` -> ALE index (the authors' mapping):
         ``0 if d == 0 else d + 1`` without fire, ``1 if d == 0 else d + 9`` with fire."""
         d, f = (int(a_k) for a_k in np.asarray(action))
         if f == 0:

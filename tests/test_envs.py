@@ -43,6 +43,22 @@ def test_distance_reward():
     assert env.position.tolist() == [5, 4]
 
 
+def test_sparse_reward_pays_only_the_target_and_the_walls():
+    env = envs.MazeEnv(2, size=4, start=(1, 1), target=(2, 2), reward="sparse")
+    env.reset(seed=0)
+    _, r, terminated, *_ = env.step([DOWN, DOWN])  # two steps farther: no shaping
+    assert (r, terminated, env.position.tolist()) == (0.0, False, [0, 0])
+    _, r, terminated, *_ = env.step([UP, UP])
+    assert (r, terminated) == (0.0, False)
+    _, r, terminated, _, info = env.step([UP, UP])
+    assert (r, terminated, info["is_success"]) == (100.0, True, True)
+    env.reset(seed=0)
+    env.position = np.array([0, 1])
+    assert env.step([DOWN, STAY])[1:3] == (-10.0, True)
+    with pytest.raises(ValueError, match="reward must be one of distance, sparse"):
+        envs.MazeEnv(2, reward="goal")
+
+
 def test_reaching_the_target():
     env = envs.MazeEnv(3, size=4, start=(1, 1, 1), target=(2, 1, 0))
     env.reset(seed=0)
