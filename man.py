@@ -471,7 +471,7 @@ class Agent:
             self.q_online = QNetworks(obs_dim, self.nvec, hidden, shared_torso or branch,
                                       enriched=not branch).to(self.device)
         self.q_target = copy.deepcopy(self.q_online).requires_grad_(False)
-        # fused Adam: one kernel for all parameters, 2.4x faster here than the default (FACTS §4)
+        # fused Adam: one kernel for all parameters, 2.4x faster than the default on a 2-core CPU
         self.optimizer = torch.optim.Adam(self.q_online.parameters(), lr=lr, eps=adam_eps, fused=True)
         self.rng = np.random.default_rng(seed)  # exploration
         self.epsilon = 1.0
@@ -856,7 +856,7 @@ class Config:
     eps_decay_steps: int = 10_000
     """Steps of the linear decay of ε."""
     loss: str = "huber"
-    """``huber`` or ``mse``. The paper uses MSE; Huber learns the maze far better (FACTS §4)."""
+    """``huber`` or ``mse``. The paper uses MSE; Huber learns the maze far better (README, *Defaults that depart from the paper*)."""
     eval_every: int = 5_000
     """Greedy evaluation every that many steps (0: only at the end)."""
     eval_episodes: int = 100

@@ -1,6 +1,7 @@
 """Atari (Section V-C): the action map, the preprocessing, life loss, scores, pickling, frame replay."""
 
 import copy
+import importlib.util
 import csv
 import io
 import json
@@ -14,13 +15,16 @@ import numpy as np
 import pytest
 import torch
 
-pytest.importorskip("ale_py")
-cv2 = pytest.importorskip("cv2")
+import envs
+import man
+from envs import make_atari, normalized_score
+from man import FrameReplayBuffer
+from test_replay import check_buffer  # tests/ is on the path
 
-import envs  # noqa: E402
-import man  # noqa: E402
-from envs import make_atari, normalized_score  # noqa: E402
-from man import FrameReplayBuffer  # noqa: E402
+# each test that plays a game skips alone where ale-py or opencv is missing; the score tests need neither
+needs_ale = pytest.mark.skipif(
+    importlib.util.find_spec("ale_py") is None or importlib.util.find_spec("cv2") is None,
+    reason="needs ale-py and opencv: pip install -e '.[atari]'")
 
 LIVES_GAME = "Frostbite"  # a Table I game with 4 lives, over in ~500 random steps, rewards of 10
 
@@ -39,6 +43,7 @@ def test_importing_loads_neither_ale_py_nor_opencv():
     assert out.stdout.split() == ["False", "False"]
 
 
+@needs_ale
 def test_joystick_fire_maps_the_18_combinations_to_their_ale_actions():
     env = make_atari("Boxing")
     meanings = env.unwrapped.get_action_meanings()
@@ -53,6 +58,7 @@ def test_joystick_fire_maps_the_18_combinations_to_their_ale_actions():
     assert indices == set(range(18))
 
 
+@needs_ale
 def test_registered_with_gymnasium_and_bad_names_list_the_valid_ones():
     env = gym.make("man/Atari-v0", game="Boxing", training=False)
     assert env.observation_space == gym.spaces.Box(0, 255, (4, 84, 84), np.uint8)
@@ -63,7 +69,10 @@ def test_registered_with_gymnasium_and_bad_names_list_the_valid_ones():
         make_atari("boxing")
 
 
+@needs_ale
 def test_preprocessing_is_deepmind_frame_for_frame():
+    import cv2
+
     """Replays the env's actions on a bare emulator and preprocesses by hand: the no-op start
     from the env's RNG, 4 frames per action, the max of the last two, grayscale, 84x84."""
     env = make_atari("Seaquest", training=False)
@@ -92,6 +101,7 @@ def test_preprocessing_is_deepmind_frame_for_frame():
     assert env.unwrapped.ale.getEpisodeFrameNumber() == noops + 4 * 50
 
 
+@needs_ale
 def test_no_op_starts_differ_between_seeds():
     env = make_atari("Boxing")
     starts = set()
@@ -117,6 +127,7 @@ def play(env, actions):
     return steps
 
 
+@needs_ale
 def test_training_env_ends_episodes_at_a_lost_life_and_goes_on_with_the_game():
     env = make_atari(LIVES_GAME, training=True)
     _, info = env.reset(seed=0)
@@ -134,6 +145,7 @@ def test_training_env_ends_episodes_at_a_lost_life_and_goes_on_with_the_game():
     assert all(np.array_equal(frame, obs[-1]) for frame in obs)  # a fresh stack for the new life
 
 
+@needs_ale
 def test_training_env_plays_the_same_game_as_the_evaluation_env():
     """Same seed, and the evaluation env given the training env's actions plus a no-op where
     the training env went on after a lost life: one game, frame for frame. The training env
@@ -165,6 +177,7 @@ def test_training_env_plays_the_same_game_as_the_evaluation_env():
     assert train_env.metadata["episode_metrics"] == ("score", "normalized_score")  # the columns man train logs
 
 
+@needs_ale
 def test_env_pickles_and_continues_identically():
     for training in (True, False):
         env = gym.make("man/Atari-v0", game=LIVES_GAME, training=training)
@@ -186,7 +199,7 @@ def test_env_pickles_and_continues_identically():
 
 
 def test_normalized_score_reproduces_table_one():
-    # Table I: DQN on Boxing 1707.86 %, van Hasselt et al.'s score 71.8 (FACTS §3)
+    # Table I: DQN on Boxing 1707.86 %, van Hasselt et al.'s score 71.8
     assert round(envs.ATARI_SCORES["Boxing"][0] + 17.0786 * 4.2, 1) == 71.8
     assert normalized_score("Boxing", 71.8) == pytest.approx(17.0786, abs=0.05 / 4.2)  # 71.8 ± 0.05
     assert normalized_score("Boxing", 0.1) == 0.0 and normalized_score("Boxing", 4.3) == pytest.approx(1.0)
@@ -208,26 +221,6 @@ def test_table_one_transcription_matches_its_mean_and_median_rows():
 # -- the frame replay buffer ------------------------------------------------------------------
 
 
-class Everything:
-    """An rng stand-in whose ``integers(high, size)`` is ``0, 1, ..., high - 1``: sample all."""
-
-    def integers(self, high, size):
-        return np.arange(high)
-
-
-def check_buffer(buffer, record):
-    """Every sampleable transition is the newest ones, and each is exactly as recorded.
-
-    ``record[t] = (s, a, s_next, terminated)``; transition t was added with reward t."""
-    batch = buffer.sample(buffer.size, Everything())
-    tags = batch.r.astype(int)
-    assert sorted(tags) == list(range(len(record) - buffer.size, len(record)))
-    for j, t in enumerate(tags):
-        s, a, s_next, terminated = record[t]
-        assert np.array_equal(batch.s[j], s) and np.array_equal(batch.s_next[j], s_next), t
-        assert np.array_equal(batch.a[j], a) and batch.terminated[j] == terminated
-
-
 def record_atari(steps):
     env = make_atari(LIVES_GAME, training=True)
     s, _ = env.reset(seed=0)
@@ -241,6 +234,7 @@ def record_atari(steps):
     return record
 
 
+@needs_ale
 def test_frame_buffer_gives_back_the_real_env_stacks_across_episodes_and_wrap_around():
     record = record_atari(700)
     starts = 1 + sum(terminated for *_, terminated in record[:-1])
@@ -260,44 +254,7 @@ def test_frame_buffer_gives_back_the_real_env_stacks_across_episodes_and_wrap_ar
     assert buffer.frames_added == len(record) + starts
 
 
-def test_frame_buffer_is_exact_for_any_padding_and_episode_length():
-    """Random 2x3 frames, zero padding, episodes of 1 to 6 steps, a ring of 7."""
-    rng = np.random.default_rng(0)
-
-    class Frames(gym.Env):
-        observation_space = gym.spaces.Box(0, 255, (2, 3), np.uint8)
-        action_space = gym.spaces.Discrete(2)
-
-        def reset(self, *, seed=None, options=None):
-            self.left = int(rng.integers(1, 7))
-            return rng.integers(0, 2, (2, 3), dtype=np.uint8), {}  # values 0, 1: repeated frames happen
-
-        def step(self, action):
-            self.left -= 1
-            return rng.integers(0, 2, (2, 3), dtype=np.uint8), 0.0, self.left == 0, False, {}
-
-    env = gym.wrappers.FrameStackObservation(Frames(), 4, padding_type="zero")
-    buffer, record = FrameReplayBuffer(7, obs_shape=(4, 2, 3), n=1), []
-    s, _ = env.reset()
-    for t in range(400):
-        a = rng.integers(2, size=1)
-        s_next, _, terminated, _, _ = env.step(a)
-        record.append((s, a, s_next, float(terminated)))
-        buffer.add(s, a, t, s_next, terminated)
-        check_buffer(buffer, record)
-        s = s_next if not terminated else env.reset()[0]
-
-
-def test_frame_buffer_stores_about_one_frame_per_transition():
-    buffer = FrameReplayBuffer(1_000_000)  # 7.1 GB, allocated lazily
-    frames = 84 * 84 * (1_000_000 + 4) / 1_000_000
-    others = 4 * 8 + 8 + 2 * 8 + 4 + 4  # frame numbers of s, of s' newest, a, r, terminated
-    assert buffer.bytes_per_transition == pytest.approx(frames + others)
-    assert buffer.bytes_per_transition < 1.01 * 84 * 84
-    with pytest.raises(ValueError, match="shifted by one frame"):
-        buffer.add(np.zeros((4, 84, 84), np.uint8), [0, 0], 0.0, np.ones((4, 84, 84), np.uint8), False)
-
-
+@needs_ale
 def test_frame_buffer_state_dict_round_trip_continues_identically():
     record = record_atari(250)
     original = FrameReplayBuffer(100)
@@ -324,6 +281,7 @@ def test_frame_buffer_state_dict_round_trip_continues_identically():
 # -- man train atari and man report -------------------------------------------------------------
 
 
+@needs_ale
 def test_a_short_atari_run_through_the_cli_and_its_table_i_row(tmp_path):
     from typer.testing import CliRunner
 
@@ -357,6 +315,7 @@ def test_a_short_atari_run_through_the_cli_and_its_table_i_row(tmp_path):
     assert result.exit_code == 2 and "not a run of one of Table I's games" in result.output
 
 
+@needs_ale
 def test_a_resumed_atari_run_continues_exactly_as_the_uninterrupted_one():
     """Trainer.state_dict at step 60 through torch.save into a fresh Trainer: at step 140 the same
     weights, replay memory and observation as the run that went straight on (lives are lost on

@@ -2,6 +2,7 @@
 copies, rendering."""
 
 import copy
+import importlib.util
 import pickle
 import subprocess
 import sys
@@ -11,9 +12,11 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-pytest.importorskip("pybullet")
+import envs
 
-import envs  # noqa: E402
+# each test that needs PyBullet skips alone where it is missing; the reward tests need none
+needs_pybullet = pytest.mark.skipif(importlib.util.find_spec("pybullet") is None,
+                                    reason="needs pybullet: pip install -e '.[stack]'")
 
 ONE, WIDE, WIDE2, BIG = 0, 1, 2, 3  # the block types: 1x1, 3x1, 3x2, 3x3 (width x height)
 
@@ -38,6 +41,7 @@ def play(pool, actions):
 # ---- spaces and registration ---------------------------------------------------------------
 
 
+@needs_pybullet
 def test_check_env():
     check_env(envs.StackEnv(), skip_render_check=True)  # rendering is checked through gym.make
     env = gym.make("man/Stack-v0")  # with a spec: the checker also renders and closes twice
@@ -109,6 +113,7 @@ def test_reward_ignores_float_noise_in_tenths():
 # ---- the physics ----------------------------------------------------------------------------
 
 
+@needs_pybullet
 def test_a_1x1_on_the_empty_floor_raises_its_column_to_one():
     env, (obs, reward, terminated, truncated, info) = play([ONE], [[ONE, 5]])
     assert info["heights"].tolist() == outline(c6=1).tolist()  # position 5 is column 6
@@ -118,12 +123,14 @@ def test_a_1x1_on_the_empty_floor_raises_its_column_to_one():
     env.close()
 
 
+@needs_pybullet
 def test_a_3x3_on_a_flat_floor_raises_three_columns_to_three():
     env, (_, _, _, _, info) = play([BIG], [[BIG, 4]])
     assert info["heights"].tolist() == outline(c4=3, c5=3, c6=3).tolist()
     env.close()
 
 
+@needs_pybullet
 def test_a_wide_block_bridging_a_gap_leaves_a_hole():
     env, (_, reward, _, _, info) = play([ONE, ONE, WIDE], [[ONE, 3], [ONE, 5], [WIDE, 4]])
     assert info["heights"].tolist() == outline(c4=2, c5=2, c6=2).tolist()  # it rests on both 1x1s
@@ -132,6 +139,7 @@ def test_a_wide_block_bridging_a_gap_leaves_a_hole():
     env.close()
 
 
+@needs_pybullet
 def test_a_block_over_an_overhang_topples():
     # a 3x3 over columns 1-3 resting on a 1x1 at column 1 only: its centre (x = 2.5) is beyond
     # the support (x 1..2), so it tips over to the right instead of standing at height 4
@@ -141,6 +149,7 @@ def test_a_block_over_an_overhang_topples():
     env.close()
 
 
+@needs_pybullet
 def test_a_block_that_falls_off_the_table_is_removed_and_counted():
     # a 3x3 over columns 13-15 resting on a 1x1 at column 13 tips over the right edge
     env, (_, _, terminated, _, info) = play([ONE, BIG], [[ONE, 12], [BIG, 13]])
@@ -153,6 +162,7 @@ def test_a_block_that_falls_off_the_table_is_removed_and_counted():
 # ---- pool, masks, episode end ---------------------------------------------------------------
 
 
+@needs_pybullet
 def test_pool_from_options_is_observed_and_masked():
     env = envs.StackEnv()
     obs, info = env.reset(seed=0, options={"pool": [BIG, BIG, ONE]})
@@ -169,6 +179,7 @@ def test_pool_from_options_is_observed_and_masked():
     env.close()
 
 
+@needs_pybullet
 def test_drawn_pools_are_7_to_10_blocks_of_every_type():
     env = envs.StackEnv()
     pools = [env.reset(seed=s)[1]["pool"] for s in range(60)]
@@ -177,6 +188,7 @@ def test_drawn_pools_are_7_to_10_blocks_of_every_type():
     env.close()
 
 
+@needs_pybullet
 def test_the_episode_ends_when_the_pool_is_empty():
     env = envs.StackEnv()
     env.reset(seed=0, options={"pool": [WIDE, ONE]})
@@ -190,6 +202,7 @@ def test_the_episode_ends_when_the_pool_is_empty():
     env.close()
 
 
+@needs_pybullet
 def test_an_invalid_action_places_nothing_and_spamming_it_is_truncated():
     env = envs.StackEnv(max_steps=3)
     obs, info = env.reset(seed=0, options={"pool": [ONE]})
@@ -202,6 +215,7 @@ def test_an_invalid_action_places_nothing_and_spamming_it_is_truncated():
     assert envs.StackEnv().max_steps == 20  # 2 x max_blocks by default
 
 
+@needs_pybullet
 def test_out_of_range_actions_are_refused():
     env = envs.StackEnv()
     env.reset(seed=0)
@@ -232,6 +246,7 @@ def rollout(env, actions_seed, steps):
     return record
 
 
+@needs_pybullet
 def test_same_seed_same_episodes():
     first, second = envs.StackEnv(), envs.StackEnv()
     first.reset(seed=3)
@@ -242,6 +257,7 @@ def test_same_seed_same_episodes():
     assert rollout(third, 0, 25) != rollout(first, 0, 25)
 
 
+@needs_pybullet
 @pytest.mark.parametrize("duplicate", [copy.deepcopy, lambda env: pickle.loads(pickle.dumps(env))])
 def test_a_copy_continues_exactly_as_the_original(duplicate):
     env = envs.StackEnv()
@@ -254,6 +270,7 @@ def test_a_copy_continues_exactly_as_the_original(duplicate):
     twin.close()
 
 
+@needs_pybullet
 def test_a_gym_make_env_can_be_deep_copied():
     env = gym.make("man/Stack-v0")
     env.reset(seed=0)
@@ -264,6 +281,7 @@ def test_a_gym_make_env_can_be_deep_copied():
 # ---- rendering and closing ------------------------------------------------------------------
 
 
+@needs_pybullet
 def test_render_is_an_rgb_picture_of_the_pile():
     env = gym.make("man/Stack-v0", render_mode="rgb_array")
     env.reset(seed=0, options={"pool": [BIG, ONE]})
@@ -275,6 +293,7 @@ def test_render_is_an_rgb_picture_of_the_pile():
     assert envs.StackEnv().render() is None  # no render_mode
 
 
+@needs_pybullet
 def test_close_twice_and_reset_after_close():
     env = envs.StackEnv()
     env.reset(seed=0)
@@ -285,6 +304,7 @@ def test_close_twice_and_reset_after_close():
     env.close()
 
 
+@needs_pybullet
 def test_a_resumed_training_run_continues_exactly_as_the_uninterrupted_one():
     """Trainer.state_dict at step 60, through torch.save, into a fresh Trainer: the same episodes
     and weights at 150 as a run that checkpointed at step 60 and went on. (Pickling restarts the
@@ -324,6 +344,7 @@ def test_a_resumed_training_run_continues_exactly_as_the_uninterrupted_one():
         assert torch.equal(p, q)
 
 
+@needs_pybullet
 def test_man_train_stack_and_eval_save_images(tmp_path):
     """The CLI: eval.csv and summary.json carry the pile's metrics; --save-images writes each final pile."""
     import csv
