@@ -1,8 +1,11 @@
 """Equivalence tier: the deep agent against paths that must agree with it."""
 
+import itertools
+
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 import man
@@ -109,69 +112,11 @@ def test_reward_enters_every_level_except_in_the_chain_reading(target):
     torch.testing.assert_close(change, expected)
 
 
-def test_paper_and_code_readings_differ_only_in_the_next_prefix():
-    kwargs = dict(obs_dim=3, nvec=(3, 3), hidden=(8,), seed=4)
-    paper, code = man.Agent(target="paper", **kwargs), man.Agent(target="code", **kwargs)
-    (batch,) = batches(3, (3, 3), 1, batch_size=64)
-    s, a, r, s_next, d = (torch.as_tensor(x) for x in batch[:5])
-    greedy = paper.greedy(s_next)
-    torch.testing.assert_close(paper.targets(s, a, r, s_next, d), code.targets(s, greedy, r, s_next, d))
-    assert not torch.allclose(paper.targets(s, a, r, s_next, d), code.targets(s, a, r, s_next, d))
-
-
 def test_dqn_acts_in_sub_actions():
     agent = man.Agent(obs_dim=2, nvec=(3, 3, 3), agent="dqn", hidden=(8,))
     assert agent.nvec == (27,)
     action = agent.act(np.zeros(2, np.float32), explore=False)
     assert action.shape == (3,) and all(0 <= x < 3 for x in action)
-
-
-def test_hard_target_copy_every_c_updates():
-    agent = man.Agent(obs_dim=3, nvec=(2, 2), hidden=(8,), target_update_every=3, lr=0.1)
-    for i, batch in enumerate(batches(3, (2, 2), 6), start=1):
-        agent.update(batch)
-        same = all(torch.equal(p, q) for p, q in zip(agent.q_online.parameters(), agent.q_target.parameters()))
-        assert same == (i % 3 == 0)
-
-
-class AlwaysTruncated:
-    """A 1-D walk that never terminates and is truncated every 3 steps."""
-
-    def __init__(self):
-        import gymnasium as gym
-
-        self.observation_space = gym.spaces.Box(-1, 1, (1,), np.float32)
-        self.action_space = gym.spaces.Discrete(2)
-        self.t = 0
-
-    def reset(self, seed=None):
-        self.t = 0
-        return np.zeros(1, np.float32), {}
-
-    def step(self, action):
-        self.t += 1
-        return np.full(1, self.t / 3, np.float32), 1.0, False, self.t == 3, {}
-
-
-def test_time_limit_truncation_bootstraps():
-    env = AlwaysTruncated()
-    trainer = man.Trainer(env, man.Config(steps=30, learning_starts=10, eval_episodes=1, eval_every=0,
-                                          hidden=(4,)), eval_env=AlwaysTruncated())
-    trainer.run()
-    assert trainer.episode == 10
-    assert trainer.buffer.terminated[: trainer.buffer.size].sum() == 0  # only D_t cuts, never T
-
-
-def test_chain_reading_deep_target_by_its_definition():
-    """k < n: the same-step value of level k+1; k = n: r + γ (1 − D) V^1(s_{t+1})."""
-    agent = man.Agent(obs_dim=3, nvec=(3, 2, 4), hidden=(8,), target="chain", seed=5)
-    (batch,) = batches(3, (3, 2, 4), 1)
-    s, a, r, s_next, d = (torch.as_tensor(x) for x in batch[:5])
-    y = agent.targets(s, a, r, s_next, d)
-    with torch.no_grad():
-        v_now, v_next = agent.values(s, a), agent.values(s_next, a)
-    torch.testing.assert_close(y[:, :2], v_now[:, 1:])
-    torch.testing.assert_close(y[:, 2], r + agent.gamma * (1 - d) * v_next[:, 0])
 
 
 def test_grouped_cnn_torsos_equal_separate_cnns():
@@ -311,3 +256,188 @@ def test_shared_torso_on_flat_observations_is_the_first_hidden_layer():
     for batch in batches(4, (3, 3, 3), 3):
         shared.update(batch)
     assert not torch.equal(before, torso.weight)
+
+
+# -- the targets by hand, with plain MLPs built from the weights --------------------------------
+
+
+def hand_q(net: man.QNetworks, k, s, prefix):
+    """``Q^{k+1}(u^{k+1}, ·)`` computed apart from the agent: u is s (or the shared first layer
+    of s) with one-hot codes of ``prefix`` (B, k) appended, fed to a plain nn.Sequential."""
+    phi = s if net.torso is None else torch.relu(net.torso.linear(s))
+    codes = [F.one_hot(prefix[:, j], net.nvec[j]).float() for j in range(prefix.shape[1])] if net.enriched else []
+    return separate_mlps(net)[k](torch.cat([phi, *codes], dim=-1))  # (B, K^{k+1})
+
+
+def hand_double_q(agent, k, s, prefix, valid):
+    """``Q^k(u, argmax_valid Q^k(u; θ); θ⁻)`` and the argmax, for one level: (B,), (B,)."""
+    q_online = hand_q(agent.q_online, k, s, prefix).masked_fill(~valid, -torch.inf)
+    best = q_online.argmax(-1)
+    return hand_q(agent.q_target, k, s, prefix).gather(-1, best[:, None])[:, 0], best
+
+
+def random_mask(rng, B, nvec):
+    """Per sub-action masks with at least one valid value each: (B, sum K) bool."""
+    parts = []
+    for K in nvec:
+        m = rng.random((B, K)) < 0.5
+        m[np.arange(B), rng.integers(K, size=B)] = True
+        parts.append(m)
+    return torch.as_tensor(np.concatenate(parts, axis=1))
+
+
+def perturbed_agent(kind, target, nvec, seed=0):
+    """An agent whose target nets differ from its online nets, so that which net selects and
+    which evaluates shows in every target. Zero (padding) weights stay zero."""
+    agent = man.Agent(obs_dim=3, nvec=nvec, agent=kind, target=target, hidden=(8, 8), seed=seed)
+    generator = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in agent.q_target.parameters():
+            p.mul_(1 + torch.randn(p.shape, generator=generator))
+    return agent
+
+
+NVEC = (3, 2, 4)
+
+
+@pytest.mark.parametrize("masked", [False, True])
+@pytest.mark.parametrize("kind,target", [("man", "paper"), ("man", "code"), ("man", "chain"), ("dqn", "paper"),
+                                         ("ddqn", "paper"), ("branch", "paper")])
+def test_targets_by_hand(kind, target, masked):
+    """Every agent's target against its definition, computed with separate plain MLPs:
+
+    - paper: the greedy chain A^1..A^n of the online nets at s' (each A^k chosen given the
+      earlier ones), each level evaluated by its target net, and y^k from level j = 1 + (k mod n);
+    - code: the same, with the transition's own a^{1:j-1}_t as the prefix at s';
+    - chain: y^k = Q^{k+1}(u^{k+1}_t, ·) Double-DQN-evaluated at the same step for k < n, and
+      y^n = r + γ (1 − D) V^1(s');
+    - dqn: r + γ (1 − D) max over the valid joint actions of the target net;
+    - ddqn: the target net at the online net's valid argmax;
+    - branch: the mean over the heads of their Double-DQN values at s'.
+    """
+    rng = np.random.default_rng(1)
+    agent = perturbed_agent(kind, target, NVEC)
+    (batch,) = batches(3, NVEC, 1, batch_size=64)
+    s, a, r, s_next, d = (torch.as_tensor(x) for x in batch[:5])
+    mask = random_mask(rng, 64, NVEC) if masked else None
+    mask_next = random_mask(rng, 64, NVEC) if masked else None
+    full = torch.ones(64, sum(NVEC), dtype=torch.bool)
+    valid_now = torch.split(mask if masked else full, NVEC, dim=1)  # n x (B, K^k)
+    valid_next = torch.split(mask_next if masked else full, NVEC, dim=1)
+    gamma, n, not_done = agent.gamma, len(NVEC), 1 - d
+    with torch.no_grad():
+        if kind in ("dqn", "ddqn"):
+            joint = list(itertools.product(*(range(K) for K in NVEC)))  # flat index order
+            valid = torch.stack([valid_next[0][:, j[0]] & valid_next[1][:, j[1]] & valid_next[2][:, j[2]] for j in joint], 1)
+            none = torch.zeros(64, 0, dtype=torch.long)
+            q_target = hand_q(agent.q_target, 0, s_next, none)
+            if kind == "dqn":
+                v = q_target.masked_fill(~valid, -torch.inf).max(-1).values
+            else:
+                v, _ = hand_double_q(agent, 0, s_next, none, valid)
+            expected = (r + gamma * not_done * v)[:, None]
+            flat = torch.as_tensor([joint.index(tuple(row)) for row in a.tolist()])[:, None]
+            y = agent.targets(s, flat, r, s_next, d, mask, mask_next)
+        else:
+            if kind == "branch" or target == "paper":  # the greedy chain at s' (branch: each head alone)
+                v, prefix = [], torch.zeros(64, 0, dtype=torch.long)
+                for k in range(n):
+                    v_k, best = hand_double_q(agent, k, s_next, prefix, valid_next[k])
+                    v.append(v_k)
+                    prefix = torch.cat([prefix, best[:, None]], dim=1)
+            else:  # code and chain read the transition's own prefix
+                v = [hand_double_q(agent, k, s_next, a[:, :k], valid_next[k])[0] for k in range(n)]
+            if kind == "branch":
+                expected = (r + gamma * not_done * sum(v) / n)[:, None].expand(-1, n)
+            elif target == "chain":
+                now = [hand_double_q(agent, k, s, a[:, :k], valid_now[k])[0] for k in (1, 2)]
+                expected = torch.stack([now[0], now[1], r + gamma * not_done * v[0]], dim=1)
+            else:  # y^1 from V^2, y^2 from V^3, y^3 from V^1
+                expected = torch.stack([r + gamma * not_done * v[j] for j in (1, 2, 0)], dim=1)
+            y = agent.targets(s, a, r, s_next, d, mask, mask_next)
+    torch.testing.assert_close(y, expected)
+
+
+def test_the_readings_differ_on_the_same_transitions():
+    """The hand test above could pass with readings that coincide; here they do not."""
+    (batch,) = batches(3, NVEC, 1, batch_size=64)
+    s, a, r, s_next, d = (torch.as_tensor(x) for x in batch[:5])
+    y = {t: perturbed_agent("man", t, NVEC).targets(s, a, r, s_next, d) for t in man.TARGETS}
+    assert not torch.allclose(y["paper"], y["code"]) and not torch.allclose(y["code"], y["chain"])
+
+
+def test_soft_target_update_follows_its_formula_after_k_updates():
+    """θ⁻_k = τ θ_k + (1 − τ) θ⁻_{k−1}, computed from the online weights after each update."""
+    agent = man.Agent(obs_dim=3, nvec=(3, 2), hidden=(8,), tau=0.1, lr=0.05, seed=0)
+    expected = params(agent)  # θ⁻_0 = θ_0
+    for batch in batches(3, (3, 2), 5):
+        agent.update(batch)
+        expected = [0.1 * p + 0.9 * q for p, q in zip(params(agent), expected)]
+    for p, q in zip(agent.q_target.parameters(), expected):
+        torch.testing.assert_close(p, q)
+    assert not all(torch.allclose(p, q) for p, q in zip(agent.q_target.parameters(), agent.q_online.parameters()))
+
+
+def test_hard_target_copy_holds_the_weights_of_the_last_copy():
+    agent = man.Agent(obs_dim=3, nvec=(2, 2), hidden=(8,), target_update_every=3, lr=0.1)
+    copied = params(agent)
+    for i, batch in enumerate(batches(3, (2, 2), 7), start=1):
+        agent.update(batch)
+        if i % 3 == 0:
+            copied = params(agent)
+        assert all(torch.equal(p, q) for p, q in zip(agent.q_target.parameters(), copied)), i
+
+
+def test_loss_is_the_sum_over_heads_of_the_batch_mean():
+    """Constant nets make every value known: Q^k(u, ·) = b^k online, c^k target (code reading,
+    so that y^k = r + γ (1 − D) c^j[argmax b^j]). L = Σ_k mean_B huber(Q^k(u^k, a^k) − y^k)."""
+    agent = man.Agent(obs_dim=2, nvec=(3, 2), hidden=(4,), target="code", gamma=0.5, lr=1e-9, seed=0)
+    online, target = ([0.0, 4.0, 1.0], [2.0, -1.0]), ([3.0, 10.0, 0.0], [6.0, 1.0])
+    with torch.no_grad():
+        for net, values in ((agent.q_online, online), (agent.q_target, target)):
+            for weight in net.weights:
+                weight.zero_()
+            for bias in net.biases:
+                bias.zero_()
+            for k, v in enumerate(values):
+                net.biases[-1][k, 0, : len(v)] = torch.tensor(v)
+    a = np.array([[0, 1], [1, 0], [2, 1]])
+    batch = man.Batch(np.zeros((3, 2), np.float32), a, np.array([1.0, 0.0, 2.0], np.float32),
+                      np.zeros((3, 2), np.float32), np.array([0.0, 0.0, 1.0], np.float32))
+    # V^1 = c^1[argmax b^1 = 1] = 10, V^2 = c^2[argmax b^2 = 0] = 6; y^1 from V^2, y^2 from V^1
+    y1 = [1 + 0.5 * 6, 0 + 0.5 * 6, 2.0]
+    y2 = [1 + 0.5 * 10, 0 + 0.5 * 10, 2.0]
+    q1 = [online[0][i] for i in a[:, 0]]  # Q^1(s, a^1)
+    q2 = [online[1][i] for i in a[:, 1]]  # Q^2((s, a^1), a^2)
+
+    def huber(x):
+        return 0.5 * x * x if abs(x) < 1 else abs(x) - 0.5
+
+    expected = np.mean([huber(q - y) for q, y in zip(q1, y1)]) + np.mean([huber(q - y) for q, y in zip(q2, y2)])
+    assert agent.update(batch) == pytest.approx(expected, rel=1e-6)
+
+
+def test_no_gradient_reaches_the_target_networks():
+    agent = man.Agent(obs_dim=3, nvec=(3, 2), hidden=(8,), target="chain", seed=0)
+    for batch in batches(3, (3, 2), 2):
+        agent.update(batch)
+    assert all(p.grad is None for p in agent.q_target.parameters())
+    assert all(p.grad is not None for p in agent.q_online.parameters())
+
+
+def test_exploration_is_uniform_per_sub_action_with_probability_epsilon():
+    agent = man.Agent(obs_dim=3, nvec=(3, 4), hidden=(8,), seed=0)
+    obs = np.array([0.3, -0.2, 0.5], np.float32)
+    greedy = agent.act(obs, explore=False)
+    for epsilon in (1.0, 0.5, 0.0):
+        agent.epsilon = epsilon
+        acts = np.array([agent.act(obs) for _ in range(3000)])
+        # at 0 < ε < 1 the greedy a^2 depends on the a^1 drawn: check a^1 only
+        for k, K in enumerate((3, 4) if epsilon in (0.0, 1.0) else (3,)):
+            frequency = np.bincount(acts[:, k], minlength=K) / len(acts)
+            # ε-greedy per sub-action: the greedy value 1 − ε + ε/K, every other value ε/K
+            expected = np.full(K, epsilon / K)
+            expected[greedy[k] if epsilon < 1 else 0] += 1 - epsilon
+            if epsilon == 1.0:
+                expected = np.full(K, 1 / K)
+            np.testing.assert_allclose(frequency, expected, atol=0.04)

@@ -44,10 +44,63 @@ def test_flat_tabular_q_solves_a_2d_maze():
     assert greedy_success(agent, env)
 
 
-def test_untrained_tabular_agent_fails_the_maze():
-    """The learning tests above can fail: with no training the greedy chain walks off."""
-    env = envs.MazeEnv(2, size=6, max_steps=30, start=(0, 0), target=(5, 4))
-    assert not greedy_success(man.TabularMAQ((3, 3)), env)
+def greedy_success_from_every_cell(agent, env):
+    """The fraction of start cells from which the greedy chain reaches the target."""
+    wins = 0
+    cells = [(x, y) for x in range(env.size) for y in range(env.size) if (x, y) != tuple(env.fixed_target)]
+    for cell in cells:
+        env.reset()
+        env.position = np.array(cell)
+        for _ in range(env.max_steps):
+            _, _, terminated, _, info = env.step(agent.act(tuple(int(x) for x in env.position), explore=False))
+            if terminated:
+                break
+        wins += info["is_success"]
+    return wins / len(cells)
+
+
+def learn_sparse_maze_from_random_transitions(agent):
+    """10k transitions of the uniform policy from uniform cells of a goal-only-reward 6 x 6 maze
+    (+100 at the target (5, 4), −10 off the grid, 0 otherwise); the greedy success from every cell."""
+    env = envs.MazeEnv(2, size=6, max_steps=30, target=(5, 4), reward="sparse")
+    rng = np.random.default_rng(0)
+    cells = [(x, y) for x in range(6) for y in range(6) if (x, y) != (5, 4)]
+    env.reset(seed=0)
+    for _ in range(10_000):
+        s = cells[rng.integers(len(cells))]
+        env.position = np.array(s)
+        a = tuple(int(x) for x in rng.integers(3, size=2))
+        _, r, terminated, _, _ = env.step(a)
+        agent.update(s, a, r, tuple(int(x) for x in env.position), terminated)
+    return greedy_success_from_every_cell(agent, env)
+
+
+def test_tabular_learning_on_a_sparse_maze_needs_the_bootstrap():
+    """With goal-only reward the myopic policy knows only the cells next to the target and the
+    walls, so γ = 0 succeeds from few cells (measured: 0.14); γ = 0.99 from every one. The
+    chain reading and flat Q-learning are off-policy; the paper reading under this uniform
+    behaviour is not (its bias, tabular/convergence.py) and is left out."""
+    for make in (lambda g: man.TabularMAQ((3, 3), 0.5, g, 0.0, "chain"), lambda g: man.TabularQ((3, 3), 0.5, g, 0.0)):
+        assert learn_sparse_maze_from_random_transitions(make(0.99)) == 1.0
+        assert learn_sparse_maze_from_random_transitions(make(0.0)) <= 0.3
+
+
+def deep_sparse_maze(target="paper", gamma=0.99, agent="man"):
+    """Random starts, a fixed target (2, 7) on a 10 x 10 grid, goal-only reward, 6k steps."""
+    make = lambda: envs.MazeEnv(2, size=10, max_steps=30, target=(2, 7), reward="sparse")  # noqa: E731
+    return man.train(make, agent=agent, target=target, gamma=gamma, steps=6_000, eval_every=0, eval_episodes=100,
+                     learning_starts=500, eps_decay_steps=3_000, hidden=(64, 64), lr=1e-3, seed=0).final
+
+
+@pytest.mark.parametrize("target", ["paper", "chain"])
+def test_deep_man_needs_its_bootstrap_on_a_sparse_maze(target):
+    """Measured, seed 0: 1.00 greedy success at γ = 0.99, 0.31 at γ = 0 (seed 1: 1.00, 0.27)."""
+    assert deep_sparse_maze(target).success_rate >= 0.9
+
+
+def test_deep_man_without_bootstrapping_fails_the_sparse_maze():
+    """The control: γ = 0 learns where the +100 is from its neighbours only."""
+    assert deep_sparse_maze("paper", gamma=0.0).success_rate <= 0.6
 
 
 def test_deep_man_solves_a_small_2d_maze():

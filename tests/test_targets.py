@@ -71,3 +71,9 @@ def test_one_sub_action_is_q_learning():
     r, d = torch.tensor([1.0]), torch.tensor([0.0])
     assert man.man_target(r, d, 0.5, v).item() == 4.5
     assert man.chain_target(r, d, 0.5, torch.tensor([[99.0]]), v[:, 0]).item() == 4.5
+
+
+def test_branch_target_is_the_mean_of_the_heads_values_for_every_head():
+    v_next = torch.tensor([[1.0, 2.0, 6.0], [1.0, 2.0, 6.0]])  # the heads' Double-DQN values at s'
+    y = man.branch_target(R, DONE, 0.5, v_next)
+    assert y.tolist() == [[1 + 0.5 * 3] * 3, [2.0] * 3]  # the mean is 3; the second is terminal
