@@ -1,0 +1,458 @@
+"""The mutation check: plant one plausible bug at a time and see the default test run catch it.
+
+    python tests/mutate.py                 # every mutant, one after another
+    python tests/mutate.py --jobs 2        # two at a time (one per core)
+    python tests/mutate.py --only soft-update-never hard-copy-never
+    python tests/mutate.py --list          # names and what each one breaks
+
+Each mutant is a small source edit of ``man.py`` or ``envs.py`` (an exact text and its
+replacement), applied to a throw-away copy of the checkout (every file git tracks or would
+track). The copy then runs ``python -m pytest -x`` with the project's own settings, so the
+``slow`` tests stay out, exactly as the README's test command. A mutant names the tests most
+likely to catch it; those run first, and only if they all pass does the whole default run
+follow. The hint only orders the work: a mutant counts as caught when any test of the
+default run fails, and as missed only when the whole default run passes.
+
+The check exits non-zero when a mutant is missed, or when its source text is no longer found
+exactly once (the code moved: move the mutant with it), so the list cannot rot silently.
+This file is not collected by pytest (its name does not start with ``test_``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@dataclass(frozen=True)
+class Mutant:
+    name: str
+    what: str  # the bug, in words
+    file: str
+    edits: tuple[tuple[str, str], ...]  # (exact source text, replacement), each found exactly once
+    hint: tuple[str, ...] = ()  # tests to run first: pytest node ids or files
+
+
+def mutant(name, what, file, old, new, *hint, more=()):
+    return Mutant(name, what, file, ((old, new), *more), tuple(hint))
+
+
+DEEP, TARGETS, TABULAR = "tests/test_deep.py", "tests/test_targets.py", "tests/test_tabular.py"
+LEARNING, RESUME, REPLAY = "tests/test_learning.py", "tests/test_resume.py", "tests/test_replay.py"
+ENVS, STACK, ATARI = "tests/test_envs.py", "tests/test_stack.py", "tests/test_atari.py"
+TRAINING = "tests/test_training.py"
+
+MUTANTS = [
+    # -- the target network ---------------------------------------------------------------
+    mutant("soft-update-never", "the soft target update does nothing (the authors' bug)", "man.py",
+           "        torch._foreach_lerp_(list(self.q_target.parameters()), list(self.q_online.parameters()), self.tau)",
+           "        pass", DEEP),
+    mutant("hard-copy-never", "the hard target copy never happens", "man.py",
+           "                self.q_target.load_state_dict(self.q_online.state_dict())",
+           "                pass", DEEP),
+    mutant("tau-wrong", "the soft update uses 1 - τ instead of τ", "man.py",
+           "list(self.q_online.parameters()), self.tau)",
+           "list(self.q_online.parameters()), 1 - self.tau)", DEEP),
+    mutant("tau-not-passed", "Config.tau never reaches the agent", "man.py",
+           "config.gamma, config.tau, config.target_update_every",
+           "config.gamma, 0.005, config.target_update_every", TRAINING),
+    mutant("hard-copy-off-by-one", "the copy every C updates comes one update late", "man.py",
+           "if self.updates % self.target_update_every == 0:",
+           "if self.updates % self.target_update_every == 1:", DEEP),
+    mutant("target-copy-before-count", "the hard copy is judged before the update is counted", "man.py",
+           "        self.updates += 1\n        self.update_target()",
+           "        self.update_target()\n        self.updates += 1", DEEP),
+    # -- no bootstrapping -----------------------------------------------------------------
+    mutant("dqn-gamma-ignored", "DQN's target ignores γ (γ = 1)", "man.py",
+           "return r + gamma * (1 - terminated) * q_next_target.max(dim=-1).values",
+           "return r + (1 - terminated) * q_next_target.max(dim=-1).values", TARGETS),
+    mutant("dqn-no-bootstrap", "DQN's target never bootstraps", "man.py",
+           "return r + gamma * (1 - terminated) * q_next_target.max(dim=-1).values",
+           "return r + 0 * q_next_target.max(dim=-1).values", TARGETS),
+    mutant("ddqn-gamma-ignored", "Double DQN's target ignores γ", "man.py",
+           "return r + gamma * (1 - terminated) * double_q(q_next_online, q_next_target)",
+           "return r + (1 - terminated) * double_q(q_next_online, q_next_target)", TARGETS),
+    mutant("ddqn-no-bootstrap", "Double DQN's target never bootstraps", "man.py",
+           "return r + gamma * (1 - terminated) * double_q(q_next_online, q_next_target)",
+           "return r + 0 * double_q(q_next_online, q_next_target)", TARGETS),
+    mutant("man-gamma-ignored", "the MAN target (paper and code readings) ignores γ", "man.py",
+           "return r[..., None] + gamma * (1 - terminated[..., None]) * v_next[..., j]",
+           "return r[..., None] + (1 - terminated[..., None]) * v_next[..., j]", TARGETS),
+    mutant("man-no-bootstrap", "the MAN target never bootstraps", "man.py",
+           "return r[..., None] + gamma * (1 - terminated[..., None]) * v_next[..., j]",
+           "return r[..., None] + 0 * v_next[..., j]", TARGETS),
+    mutant("chain-gamma-ignored", "the chain target ignores γ", "man.py",
+           "y[..., -1] = r + gamma * (1 - terminated) * v1_next",
+           "y[..., -1] = r + (1 - terminated) * v1_next", TARGETS),
+    mutant("chain-no-bootstrap", "the chain target never bootstraps", "man.py",
+           "y[..., -1] = r + gamma * (1 - terminated) * v1_next",
+           "y[..., -1] = r + 0 * v1_next", TARGETS),
+    mutant("branch-gamma-ignored", "the branch target ignores γ", "man.py",
+           "y = r + gamma * (1 - terminated) * v_next.mean(dim=-1)",
+           "y = r + (1 - terminated) * v_next.mean(dim=-1)", TARGETS, DEEP),
+    mutant("branch-no-bootstrap", "the branch target never bootstraps", "man.py",
+           "y = r + gamma * (1 - terminated) * v_next.mean(dim=-1)",
+           "y = r + 0 * v_next.mean(dim=-1)", TARGETS, DEEP),
+    mutant("gamma-not-passed", "Config.gamma never reaches the agent (γ = 0)", "man.py",
+           "config.gamma, config.tau, config.target_update_every",
+           "0.0, config.tau, config.target_update_every", LEARNING),
+    mutant("tabular-gamma-ignored", "the tabular agent's targets ignore its γ", "man.py",
+           "return man_target(r, d, self.gamma, self.values(next_state, prefix))",
+           "return man_target(r, d, 1.0, self.values(next_state, prefix))", TABULAR),
+    # -- terminal and truncated -----------------------------------------------------------
+    mutant("truncation-is-terminal", "a time-limit truncation is stored as terminal", "man.py",
+           "self.buffer.add(self.obs, a, reward, obs_next, terminated, self.mask, mask_next)",
+           "self.buffer.add(self.obs, a, reward, obs_next, terminated or truncated, self.mask, mask_next)",
+           TRAINING, DEEP),
+    mutant("truncation-stores-reset-obs", "the stored s' of a truncated step is the next episode's start",
+           "man.py",
+           "            if terminated or truncated:\n                self.episode += 1",
+           "            if truncated:\n                obs_next, _ = self.env.reset()\n"
+           "                self.buffer.s_next[(self.buffer.pos - 1) % self.buffer.capacity] = obs_next\n"
+           "            if terminated or truncated:\n                self.episode += 1", TRAINING),
+    mutant("terminal-bootstrapped", "a terminal s' is stored as not terminal", "man.py",
+           "self.buffer.add(self.obs, a, reward, obs_next, terminated, self.mask, mask_next)",
+           "self.buffer.add(self.obs, a, reward, obs_next, False, self.mask, mask_next)", TRAINING, LEARNING),
+    mutant("terminal-ignored-in-update", "the update drops the done flags", "man.py",
+           "y = self.targets(s, a, r, s_next, terminated, mask, mask_next)",
+           "y = self.targets(s, a, r, s_next, torch.zeros_like(terminated), mask, mask_next)", DEEP, LEARNING),
+    # -- the enriched state ---------------------------------------------------------------
+    mutant("codes-dropped-acting", "acting never writes a^k into u^{k+1}", "man.py",
+           "                u[0, net.offsets[k] + a[k]] = 1.0  # u^{k+1} = (u^k, a^k)",
+           "                pass", DEEP),
+    mutant("codes-raw-acting", "acting feeds a^k as a raw integer, not one-hot", "man.py",
+           "                u[0, net.offsets[k] + a[k]] = 1.0  # u^{k+1} = (u^k, a^k)",
+           "                u[0, net.offsets[k]] = float(a[k])", DEEP),
+    mutant("codes-dropped-greedy", "the greedy chain never writes A^k into u^{k+1}", "man.py",
+           "                u[rows, net.offsets[k] + a[:, k]] = 1.0  # u^{k+1} = (u^k, A^k)",
+           "                pass", DEEP),
+    mutant("codes-dropped-training", "the enriched state of training has no codes", "man.py",
+           "        codes.scatter_(1, a[:, :-1] + self.code_offsets, 1.0)  # (B, codes): a^{1:n-1}",
+           "        pass", DEEP),
+    mutant("codes-raw-training", "training feeds the earlier sub-actions as raw integers", "man.py",
+           "        codes.scatter_(1, a[:, :-1] + self.code_offsets, 1.0)  # (B, codes): a^{1:n-1}",
+           "        codes[:, self.code_offsets] = a[:, :-1].to(codes.dtype)", DEEP),
+    mutant("codes-all-levels", "every level sees all earlier codes, u^k holds a^{k..n-1} too", "man.py",
+           "        codes = codes[None] * self.code_mask[:, None, :]",
+           "        codes = codes[None].expand(self.n, -1, -1)", DEEP),
+    # -- the readings of the MAN target ---------------------------------------------------
+    mutant("paper-uses-own-prefix", "the paper reading uses the transition's own prefix", "man.py",
+           'prefix = None if self.target == "paper" else a', "prefix = a", DEEP),
+    mutant("code-uses-greedy-prefix", "the code reading uses the greedy chain", "man.py",
+           'prefix = None if self.target == "paper" else a', "prefix = None", DEEP),
+    mutant("tabular-paper-uses-own-prefix", "the tabular paper reading uses the transition's own prefix",
+           "man.py",
+           "prefix = TabularMAQ.act(self, next_state, explore=False)", "prefix = action", TABULAR),
+    mutant("next-level-off-by-one", "j = 2 + (k mod n) instead of 1 + (k mod n)", "man.py",
+           "return [(k + 1) % n for k in range(n)]", "return [(k + 2) % n for k in range(n)]", TARGETS),
+    mutant("next-level-self", "j = k: each level bootstraps from itself", "man.py",
+           "return [(k + 1) % n for k in range(n)]", "return [k for k in range(n)]", TARGETS),
+    mutant("chain-v1-with-prefix", "the chain reading's V^1(s') is read at level 2", "man.py",
+           "v1_next = self.values(s_next, a, valid_next)[:, 0]",
+           "v1_next = self.values(s_next, a, valid_next)[:, 1]", DEEP),
+    mutant("tabular-targets-after-update", "the tabular update changes Q^1 before computing y^2", "man.py",
+           "        y = self.targets(state, action, reward, next_state, terminated)\n        for k in range(self.n):\n",
+           "        for k in range(self.n):\n            y = self.targets(state, action, reward, next_state, terminated)\n",
+           TABULAR),
+    # -- Double DQN -------------------------------------------------------------------------
+    mutant("double-q-selects-by-target", "Double DQN's argmax is taken over the target values", "man.py",
+           "    a_star = q_online.argmax(dim=-1, keepdim=True)  # (B, 1)",
+           "    a_star = q_target.argmax(dim=-1, keepdim=True)  # (B, 1)", TARGETS),
+    mutant("ddqn-selects-by-target", "the ddqn agent selects a' with the target net", "man.py",
+           "            q_next_online = self.q_online(self.q_online.enrich(s_next, a))[0]  # (B, K)",
+           "            q_next_online = self.q_target(self.q_target.enrich(s_next, a))[0]  # (B, K)", DEEP),
+    mutant("ddqn-evaluates-by-online", "the ddqn agent evaluates a' with the online net", "man.py",
+           "            q_next_target = self.q_target(self.q_target.enrich(s_next, a))[0]  # (B, K)\n"
+           "            return ddqn_target",
+           "            q_next_target = self.q_online(self.q_online.enrich(s_next, a))[0]  # (B, K)\n"
+           "            return ddqn_target", DEEP),
+    mutant("dqn-evaluates-by-online", "the dqn agent's max is over the online net", "man.py",
+           "            q_next_target = self.q_target(self.q_target.enrich(s_next, a))[0]  # (B, K)\n"
+           "            if valid_next",
+           "            q_next_target = self.q_online(self.q_online.enrich(s_next, a))[0]  # (B, K)\n"
+           "            if valid_next", DEEP),
+    mutant("greedy-chain-by-target", "the paper reading's greedy chain at s' is the target net's", "man.py",
+           "        net, B = self.q_online, s.shape[0]", "        net, B = self.q_target, s.shape[0]", DEEP),
+    mutant("paper-evaluates-by-online", "the paper reading evaluates the greedy chain with the online net",
+           "man.py",
+           "            q = self.q_target(self.q_target.enrich(s, prefix))  # (n, B, max K)",
+           "            q = self.q_online(self.q_online.enrich(s, prefix))  # (n, B, max K)", DEEP),
+    mutant("code-evaluates-by-online", "the code and chain readings evaluate with the online net", "man.py",
+           "return double_q(q_online, self.q_target(self.q_target.enrich(s, prefix))).T",
+           "return double_q(q_online, self.q_online(self.q_online.enrich(s, prefix))).T", DEEP),
+    # -- action masks -----------------------------------------------------------------------
+    mutant("mask-next-ignored", "the targets ignore the mask at s'", "man.py",
+           "        valid_next = self.valid(mask_next)", "        valid_next = None", DEEP),
+    mutant("paper-mask-next-ignored", "the paper reading's greedy chain at s' ignores the mask", "man.py",
+           "            prefix = self.greedy(s, valid)  # (B, n)", "            prefix = self.greedy(s, None)  # (B, n)",
+           DEEP),
+    mutant("code-mask-next-ignored", "the code and chain readings' max at s' ignores the mask", "man.py",
+           "        if valid is not None:\n            q_online = q_online.masked_fill(~valid, -math.inf)",
+           "        if False:\n            q_online = q_online.masked_fill(~valid, -math.inf)", DEEP),
+    mutant("chain-mask-now-ignored", "the chain reading ignores the mask at s", "man.py",
+           "self.values(s, a, self.valid(mask)), v1_next)", "self.values(s, a, None), v1_next)", DEEP),
+    mutant("dqn-mask-next-ignored", "DQN's max at s' ignores the mask", "man.py",
+           "                q_next_target = q_next_target.masked_fill(~valid_next[0], -math.inf)",
+           "                pass", DEEP),
+    mutant("act-greedy-mask-ignored", "greedy acting ignores the mask", "man.py",
+           "                if valid is not None:\n                    q_k = q_k.masked_fill(~valid[k, :, :K], -math.inf)\n"
+           "                a.append(int(q_k.argmax()))",
+           "                a.append(int(q_k.argmax()))", DEEP),
+    mutant("act-explore-mask-ignored", "exploration ignores the mask", "man.py",
+           "a.append(int(self.rng.choice(np.flatnonzero(valid[k, 0, :K].cpu().numpy()))))",
+           "a.append(int(self.rng.integers(K)))", DEEP),
+    mutant("eval-mask-ignored", "evaluation acts without the env's mask", "man.py",
+           "agent.act(obs, explore=False, mask=env_mask(info))", "agent.act(obs, explore=False, mask=None)",
+           TRAINING, STACK),
+    mutant("terminal-mask-not-forced-valid", "a terminal s' with no valid action is stored as it is",
+           "man.py",
+           "self.mask_next[i] = True if terminated else mask_next", "self.mask_next[i] = mask_next", REPLAY),
+    # -- exploration and evaluation -------------------------------------------------------
+    mutant("epsilon-never-applied", "acting is always greedy", "man.py",
+           "            if explore and self.rng.random() < self.epsilon:\n                if valid is None:",
+           "            if False:\n                if valid is None:", DEEP, TRAINING),
+    mutant("epsilon-schedule-no-end", "ε decays to 0, not to its end value", "man.py",
+           "return start + (end - start) * min(step / duration, 1.0)",
+           "return start + (0.0 - start) * min(step / duration, 1.0)", TRAINING),
+    mutant("epsilon-schedule-no-floor", "ε keeps falling past its end value", "man.py",
+           "return start + (end - start) * min(step / duration, 1.0)",
+           "return start + (end - start) * (step / duration)", TRAINING),
+    mutant("epsilon-schedule-not-used", "the loop never schedules ε (stays at 1)", "man.py",
+           "            agent.epsilon = linear_schedule(self.step, c.eps_start, c.eps_end, c.eps_decay_steps)\n",
+           "", TRAINING, LEARNING),
+    mutant("eval-same-episode", "every evaluation episode resets with the same seed", "man.py",
+           "        obs, info = env.reset(seed=seed + i)", "        obs, info = env.reset(seed=seed)", TRAINING),
+    mutant("eval-explores", "evaluation explores with the agent's training ε", "man.py",
+           "agent.act(obs, explore=False, mask=env_mask(info))", "agent.act(obs, explore=True, mask=env_mask(info))",
+           TRAINING),
+    mutant("eval-epsilon-ignored", "evaluation's ε is never applied", "man.py",
+           "            if epsilon > 0 and rng.random() < epsilon:", "            if False:", DEEP),
+    # -- the loss ---------------------------------------------------------------------------
+    mutant("loss-mean-over-heads", "the loss is averaged over the heads, not summed", "man.py",
+           'loss = td_loss(q_taken, y, reduction="none").mean(dim=0).sum()',
+           'loss = td_loss(q_taken, y, reduction="none").mean()', DEEP),
+    mutant("loss-huber-is-mse", "the Huber loss is MSE", "man.py",
+           'td_loss = F.smooth_l1_loss if self.loss == "huber" else F.mse_loss', "td_loss = F.mse_loss", DEEP),
+    mutant("loss-q-of-wrong-action", "Q^k(u^k, ·) is read at a^1 for every level", "man.py",
+           "q_taken = q.gather(-1, a.T[..., None]).squeeze(-1).T",
+           "q_taken = q.gather(-1, a[:, :1].T.expand(self.n, -1)[..., None]).squeeze(-1).T", DEEP),
+    mutant("gradient-reaches-target", "the target is not detached: the target nets get gradients",
+           "man.py", "    @torch.no_grad()\n    def targets(", "    def targets(", DEEP,
+           more=(("self.q_target = copy.deepcopy(self.q_online).requires_grad_(False)",
+                  "self.q_target = copy.deepcopy(self.q_online)"),)),
+    # -- replay -----------------------------------------------------------------------------
+    mutant("replay-samples-unwritten", "sampling draws slots never written", "man.py",
+           "        i = rng.integers(self.size, size=batch_size)", "        i = rng.integers(self.capacity, size=batch_size)",
+           REPLAY),
+    mutant("replay-wrap-off-by-one", "the ring wraps one slot early", "man.py",
+           "        self.pos = (i + 1) % self.capacity", "        self.pos = (i + 1) % (self.capacity - 1)", REPLAY),
+    mutant("replay-size-past-capacity", "the size grows past the capacity", "man.py",
+           "        self.size = min(self.size + 1, self.capacity)\n\n    def sample(self, batch_size, rng) -> Batch:\n"
+           "        i = rng",
+           "        self.size = min(self.size + 1, self.capacity + 1)\n\n    def sample(self, batch_size, rng) -> Batch:\n"
+           "        i = rng", REPLAY),
+    mutant("replay-stores-s-as-next", "s' is stored as s", "man.py",
+           "np.ravel(s), a, r, np.ravel(s_next), terminated)", "np.ravel(s), a, r, np.ravel(s), terminated)", REPLAY),
+    mutant("frames-mix-episodes", "a new episode's s is taken for the previous s'", "man.py",
+           "if self.last is not None and np.array_equal(s, self.stacks(self.last)):",
+           "if self.last is not None:", REPLAY, ATARI),
+    mutant("frames-ring-too-small", "the frame ring has capacity slots, not capacity + k", "man.py",
+           "self.frames = np.zeros((self.capacity + self.k, *frame_shape), np.uint8)",
+           "self.frames = np.zeros((self.capacity, *frame_shape), np.uint8)", REPLAY, ATARI),
+    mutant("frames-keep-overwritten", "transitions whose frames were overwritten stay sampleable", "man.py",
+           "while self.s_frames[(self.pos - self.size) % self.capacity, 0] < oldest_kept:",
+           "while False:", REPLAY, ATARI),
+    mutant("frames-next-off-by-one", "s' is read one frame early", "man.py",
+           "next_numbers = np.concatenate([s_numbers[:, 1:], self.next_frame[i, None]], axis=1)",
+           "next_numbers = np.concatenate([s_numbers[:, 1:], self.next_frame[i, None] - 1], axis=1)", REPLAY, ATARI),
+    # -- checkpoints ------------------------------------------------------------------------
+    mutant("checkpoint-no-replay-rng", "resume leaves out the replay-sampling RNG", "man.py",
+           '        self.rng.bit_generator.state = state["rng"]\n        torch.set_rng_state',
+           "        torch.set_rng_state", RESUME),
+    mutant("checkpoint-no-agent-rng", "resume leaves out the exploration RNG", "man.py",
+           '        self.rng.bit_generator.state = state["rng"]\n        self.updates',
+           "        self.updates", RESUME),
+    mutant("checkpoint-no-optimizer", "resume leaves out the optimiser state", "man.py",
+           '        self.optimizer.load_state_dict(state["optimizer"])\n', "", RESUME),
+    mutant("checkpoint-no-buffer", "resume leaves out the replay buffer", "man.py",
+           '        self.buffer.load_state_dict(state["buffer"])\n', "", RESUME),
+    mutant("checkpoint-no-target-net", "resume leaves out the target network", "man.py",
+           '        self.q_target.load_state_dict(state["target"])\n', "", RESUME),
+    mutant("checkpoint-no-env", "resume starts a fresh env", "man.py",
+           '        self.env = pickle.loads(state["env"].numpy().tobytes())  # a checkpoint is trusted input\n',
+           "", RESUME),
+    # -- the action index -------------------------------------------------------------------
+    mutant("flat-index-reversed", "the mixed-radix index has its digits reversed", "man.py",
+           "    for k, K in enumerate(nvec):\n        index = index * K + a[..., k]",
+           "    for k, K in reversed(list(enumerate(nvec))):\n        index = index * K + a[..., k]", TARGETS),
+    mutant("split-index-reversed", "split_index returns the digits reversed", "man.py",
+           "    return np.stack(digits[::-1], axis=-1)", "    return np.stack(digits, axis=-1)", TARGETS),
+    # -- the rewards ------------------------------------------------------------------------
+    mutant("maze-distance-sign", "the maze rewards moving away", "envs.py",
+           'shaping = float(before - self.distance()) if self.reward == "distance" else 0.0',
+           'shaping = float(self.distance() - before) if self.reward == "distance" else 0.0', ENVS),
+    mutant("maze-off-grid-reward", "leaving the grid costs 1, not 10", "envs.py",
+           "reward, terminated = -10.0, True", "reward, terminated = -1.0, True", ENVS),
+    mutant("maze-off-grid-continues", "leaving the grid does not end the episode", "envs.py",
+           "reward, terminated = -10.0, True", "reward, terminated = -10.0, False", ENVS),
+    mutant("maze-sparse-is-shaped", "the sparse maze still pays the distance shaping", "envs.py",
+           'if self.reward == "distance" else 0.0', "", ENVS),
+    mutant("maze-goal-reward", "reaching the target pays 10, not 100", "envs.py",
+           "reward = 100.0 if success else shaping", "reward = 10.0 if success else shaping", ENVS),
+    mutant("stack-bumpier-sign", "a bumpier outline earns +0.3", "envs.py",
+           "        b = -0.3", "        b = 0.3", STACK),
+    mutant("stack-holes-weight", "a hole costs 1, not 0.7", "envs.py",
+           "o = 0.7 * float(np.sum(under < rest - SAME))", "o = 1.0 * float(np.sum(under < rest - SAME))", STACK),
+    mutant("stack-landing-on-floor", "landing on the floor counts as landing on a block", "envs.py",
+           "l = float(rest > SAME)", "l = float(rest >= 0)", STACK),
+    mutant("stack-height-ignored", "the height term never applies", "envs.py",
+           "h = float(after.max() > before.max() + SAME)", "h = 0.0", STACK),
+    mutant("stack-flatter-unchanged", "an unchanged bumpiness earns +1", "envs.py",
+           "if flat_after < flat_before - SAME:", "if flat_after <= flat_before + SAME:", STACK),
+]
+
+
+def checkout_files() -> list[str]:
+    """Every file of the working tree that git tracks or would track (not the ignored ones)."""
+    out = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard", "-z"],
+                         cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    return [name for name in out.split("\0") if name and (ROOT / name).is_file()]
+
+
+def copy_checkout(files, to: Path, source: Path = ROOT):
+    for name in files:
+        (to / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(source / name, to / name)
+
+
+def apply(m: Mutant, root: Path) -> str | None:
+    """Apply the edits in ``root``; returns why not, or None."""
+    path = root / m.file
+    source = path.read_text()
+    for old, new in m.edits:
+        count = source.count(old)
+        if count != 1:
+            return f"its text is found {count} times in {m.file}, not once: {old.splitlines()[0].strip()!r}"
+        source = source.replace(old, new)
+    path.write_text(source)
+    return None
+
+
+FAILED = re.compile(r"^(?:FAILED|ERROR) (\S+)", re.MULTILINE)
+
+
+def pytest_run(root: Path, args, timeout) -> tuple[str, str]:
+    """``python -m pytest -x`` in ``root`` with the project's settings.
+
+    Returns ("passed", ""), ("failed", the first failed test) or ("defect", why the run says
+    nothing about the mutant: a hint that names no test, a usage error)."""
+    env = {**os.environ, "PYTHONPATH": str(root), "PYTHONDONTWRITEBYTECODE": "1"}
+    try:
+        done = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *args],
+                              cwd=root, env=env, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:  # a mutant that hangs a test is caught, but say so
+        return "failed", f"(a test ran past {timeout} s)"
+    if done.returncode == 0:
+        return "passed", ""
+    failed = FAILED.findall(done.stdout)
+    if done.returncode in (1, 2) and failed:  # 1: a test failed; 2: a collection error under -x
+        return "failed", failed[0]
+    tail = (done.stdout.strip().splitlines() or done.stderr.strip().splitlines() or [""])[-1]
+    return "defect", f"pytest exit {done.returncode}: {tail}"
+
+
+@dataclass
+class Outcome:
+    mutant: Mutant
+    status: str  # caught; MISSED; STALE: its text is not found; DEFECT: its pytest run was not a test run
+    by: str
+    seconds: float
+
+
+def check(m: Mutant, files, snapshot: Path, timeout) -> Outcome:
+    start = time.time()
+    with tempfile.TemporaryDirectory(prefix=f"mutant-{m.name}-") as tmp:
+        root = Path(tmp)
+        copy_checkout(files, root, snapshot)
+        stale = apply(m, root)
+        if stale:
+            return Outcome(m, "STALE", stale, time.time() - start)
+        for args in ([*m.hint], []) if m.hint else ([],):
+            result, by = pytest_run(root, args, timeout)
+            if result != "passed":
+                return Outcome(m, "caught" if result == "failed" else "DEFECT", by, time.time() - start)
+        return Outcome(m, "MISSED", "the whole default test run passes", time.time() - start)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--only", nargs="+", metavar="NAME", help="run these mutants only")
+    parser.add_argument("--jobs", type=int, default=1, help="mutants checked at once (default 1)")
+    parser.add_argument("--timeout", type=int, default=900, help="seconds per pytest run (default 900)")
+    parser.add_argument("--list", action="store_true", help="list the mutants and exit")
+    parser.add_argument("--stale", action="store_true", help="only check that every mutant's text is found, then exit")
+    parser.add_argument("--no-baseline", action="store_true",
+                        help="skip the first run of the unmutated checkout (only where it has just passed)")
+    args = parser.parse_args(argv)
+    names = [m.name for m in MUTANTS]
+    duplicates = {name for name in names if names.count(name) > 1}
+    if duplicates:
+        parser.error(f"mutant names used twice: {', '.join(sorted(duplicates))}")
+    chosen = MUTANTS
+    if args.only:
+        unknown = set(args.only) - set(names)
+        if unknown:
+            parser.error(f"unknown mutants: {', '.join(sorted(unknown))}")
+        chosen = [m for m in MUTANTS if m.name in args.only]
+    if args.list:
+        for m in chosen:
+            print(f"{m.name:32} {m.file:8} {m.what}")
+        return 0
+    files = checkout_files()
+    if args.stale:
+        stale = {}
+        with tempfile.TemporaryDirectory() as tmp:
+            for m in chosen:
+                copy_checkout(["man.py", "envs.py"], Path(tmp))  # the unmutated sources
+                why = apply(m, Path(tmp))
+                if why:
+                    stale[m.name] = why
+        for name, why in stale.items():
+            print(f"STALE   {name:32} {why}")
+        print(f"{len(chosen) - len(stale)} of {len(chosen)} mutants apply")
+        return 1 if stale else 0
+    start = time.time()
+    outcomes = []
+    with tempfile.TemporaryDirectory(prefix="mutants-checkout-") as tmp:
+        snapshot = Path(tmp)  # the checkout as it is now: later edits do not leak into the mutants
+        copy_checkout(files, snapshot)
+        if not args.no_baseline:  # a failing suite would "catch" every mutant
+            result, by = pytest_run(snapshot, [], args.timeout)
+            print(f"baseline: the unmutated checkout {'passes' if result == 'passed' else 'FAILS: ' + by}"
+                  f" ({time.time() - start:.0f} s)", flush=True)
+            if result != "passed":
+                return 1
+        with ThreadPoolExecutor(max(1, args.jobs)) as pool:
+            for outcome in pool.map(lambda m: check(m, files, snapshot, args.timeout), chosen):
+                outcomes.append(outcome)
+                print(f"{outcome.status:7} {outcome.mutant.name:32} {outcome.seconds:6.1f} s  {outcome.by}", flush=True)
+    caught = sum(o.status == "caught" for o in outcomes)
+    bad = [o for o in outcomes if o.status != "caught"]
+    print(f"\n{caught} of {len(outcomes)} mutants caught in {time.time() - start:.0f} s"
+          + (f"; not caught: {', '.join(o.mutant.name for o in bad)}" if bad else ""))
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
