@@ -1,14 +1,8 @@
 """The mutation check (tests/mutate.py) cannot rot: every mutant still finds its source text."""
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
-spec = importlib.util.spec_from_file_location("mutate", ROOT / "tests" / "mutate.py")
-mutate = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(mutate)
+import mutate  # tests/mutate.py: tests/ is on the path
 
 
 @pytest.mark.parametrize("m", mutate.MUTANTS, ids=lambda m: m.name)
