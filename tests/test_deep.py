@@ -9,6 +9,7 @@ import torch.nn.functional as F
 from torch import nn
 
 import man
+from test_training import constant_q  # tests/ is on the path
 
 
 def batches(obs_dim, nvec, count, batch_size=16, seed=0):
@@ -393,14 +394,7 @@ def test_loss_is_the_sum_over_heads_of_the_batch_mean():
     so that y^k = r + γ (1 − D) c^j[argmax b^j]). L = Σ_k mean_B huber(Q^k(u^k, a^k) − y^k)."""
     agent = man.Agent(obs_dim=2, nvec=(3, 2), hidden=(4,), target="code", gamma=0.5, lr=1e-9, seed=0)
     online, target = ([0.0, 4.0, 1.0], [2.0, -1.0]), ([3.0, 10.0, 0.0], [6.0, 1.0])
-    with torch.no_grad():
-        for net, values in ((agent.q_online, online), (agent.q_target, target)):
-            for weight in net.weights:
-                weight.zero_()
-            for bias in net.biases:
-                bias.zero_()
-            for k, v in enumerate(values):
-                net.biases[-1][k, 0, : len(v)] = torch.tensor(v)
+    constant_q(agent, online, target)
     a = np.array([[0, 1], [1, 0], [2, 1]])
     batch = man.Batch(np.zeros((3, 2), np.float32), a, np.array([1.0, 0.0, 2.0], np.float32),
                       np.zeros((3, 2), np.float32), np.array([0.0, 0.0, 1.0], np.float32))

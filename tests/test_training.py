@@ -39,14 +39,16 @@ def walk_trainer(env, **settings):
 
 
 def constant_q(agent, online, target):
-    """Make Q(s, ·) the same for every s: zero weights, the last biases ``online`` / ``target``."""
+    """Make every ``Q^k(u, ·)`` the same for every u: zero weights, and the last biases of head
+    k ``online[k]`` (online net) and ``target[k]`` (target net)."""
     with torch.no_grad():
-        for net, values in ((agent.q_online, online), (agent.q_target, target)):
+        for net, heads in ((agent.q_online, online), (agent.q_target, target)):
             for weight in net.weights:
                 weight.zero_()
             for bias in net.biases:
                 bias.zero_()
-            net.biases[-1][0, 0, : len(values)] = torch.tensor(values)
+            for k, values in enumerate(heads):
+                net.biases[-1][k, 0, : len(values)] = torch.tensor(values)
 
 
 def stored(trainer):
@@ -64,7 +66,7 @@ def test_a_truncated_step_stores_its_real_last_observation_and_bootstraps():
     torch.testing.assert_close(s_next[last, 0], torch.full((10,), 0.3))  # not the next episode's start, 0
     assert d.sum() == 0  # only D_t cuts, never T
     # with Q(s', ·) = (2, 5) the Double-DQN target is r + γ 5: the truncated s' is bootstrapped
-    constant_q(trainer.agent, online=(0.0, 1.0), target=(2.0, 5.0))
+    constant_q(trainer.agent, online=[(0.0, 1.0)], target=[(2.0, 5.0)])
     y = trainer.agent.targets(s[last], a[last], r[last], s_next[last], d[last])
     torch.testing.assert_close(y, torch.full((10, 1), 1 + 0.99 * 5))
 
@@ -75,7 +77,7 @@ def test_a_terminal_step_is_stored_as_terminal_and_its_target_is_the_reward():
     s, a, r, s_next, d = stored(trainer)
     last = torch.isclose(s[:, 0], torch.tensor(0.2))
     assert last.sum() == 10 and (d == last.float()).all()  # terminal exactly at the third steps
-    constant_q(trainer.agent, online=(0.0, 1.0), target=(2.0, 5.0))
+    constant_q(trainer.agent, online=[(0.0, 1.0)], target=[(2.0, 5.0)])
     y = trainer.agent.targets(s, a, r, s_next, d)
     torch.testing.assert_close(y[:, 0], torch.where(last, 1.0, 1 + 0.99 * 5))
 
