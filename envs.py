@@ -573,7 +573,7 @@ gym.register(id="man/Stack-v0", entry_point="envs:StackEnv")
 # ---------------------------------------------------------------------------------------------
 
 # (random, human) scores of Mnih et al. 2015 (Nature, Extended Data Table 2), which van Hasselt
-# et al. 2016 and the paper's Table I normalise with (Mnih et al. 2015, Extended Data Table 2). Later papers use another
+# et al. 2016 and the paper's Table I normalise with. Later papers use another
 # human set (the "Atari-57" one, e.g. Boxing 12.1): do not mix the two.
 ATARI_SCORES = {
     "Boxing": (0.1, 4.3),

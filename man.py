@@ -856,7 +856,8 @@ class Config:
     eps_decay_steps: int = 10_000
     """Steps of the linear decay of ε."""
     loss: str = "huber"
-    """``huber`` or ``mse``. The paper uses MSE; Huber learns the maze far better (README, *Defaults that depart from the paper*)."""
+    """``huber`` or ``mse``. The paper uses MSE; Huber learns the maze far better (README,
+    *Defaults that depart from the paper*)."""
     eval_every: int = 5_000
     """Greedy evaluation every that many steps (0: only at the end)."""
     eval_episodes: int = 100

@@ -1,10 +1,16 @@
 """Learning tier: small mazes must be solved within a budget."""
 
+import sys
+
 import numpy as np
 import pytest
 
+import cli
 import envs
 import man
+
+sys.path.insert(0, str(cli.TABULAR))
+import _common  # noqa: E402  (tabular/_common.py: random transitions, greedy success from every cell)
 
 
 def run_tabular(agent, env, episodes):
@@ -44,35 +50,13 @@ def test_flat_tabular_q_solves_a_2d_maze():
     assert greedy_success(agent, env)
 
 
-def greedy_success_from_every_cell(agent, env):
-    """The fraction of start cells from which the greedy chain reaches the target."""
-    wins = 0
-    cells = [(x, y) for x in range(env.size) for y in range(env.size) if (x, y) != tuple(env.fixed_target)]
-    for cell in cells:
-        env.reset()
-        env.position = np.array(cell)
-        for _ in range(env.max_steps):
-            _, _, terminated, _, info = env.step(agent.act(tuple(int(x) for x in env.position), explore=False))
-            if terminated:
-                break
-        wins += info["is_success"]
-    return wins / len(cells)
-
-
 def learn_sparse_maze_from_random_transitions(agent):
     """10k transitions of the uniform policy from uniform cells of a goal-only-reward 6 x 6 maze
     (+100 at the target (5, 4), −10 off the grid, 0 otherwise); the greedy success from every cell."""
     env = envs.MazeEnv(2, size=6, max_steps=30, target=(5, 4), reward="sparse")
-    rng = np.random.default_rng(0)
-    cells = [(x, y) for x in range(6) for y in range(6) if (x, y) != (5, 4)]
-    env.reset(seed=0)
-    for _ in range(10_000):
-        s = cells[rng.integers(len(cells))]
-        env.position = np.array(s)
-        a = tuple(int(x) for x in rng.integers(3, size=2))
-        _, r, terminated, _, _ = env.step(a)
-        agent.update(s, a, r, tuple(int(x) for x in env.position), terminated)
-    return greedy_success_from_every_cell(agent, env)
+    for transition in _common.random_transitions(env, 10_000, np.random.default_rng(0)):
+        agent.update(*transition)
+    return _common.greedy_success(agent, env)
 
 
 def test_tabular_learning_on_a_sparse_maze_needs_the_bootstrap():
