@@ -80,6 +80,9 @@ Agents = enum.Enum("Agents", {name: name for name in man.AGENTS}, type=str)
 Targets = enum.Enum("Targets", {name: name for name in man.TARGETS}, type=str)
 Losses = enum.Enum("Losses", {name: name for name in man.LOSSES}, type=str)
 Presets = enum.Enum("Presets", {"default": "default", "paper": "paper"}, type=str)
+Explorations = enum.Enum("Explorations", {name: name for name in man.EXPLORATIONS}, type=str)
+Observations = enum.Enum("Observations", {name: name for name in envs.MazeEnv.OBSERVATIONS}, type=str)
+Rewards = enum.Enum("Rewards", {name: name for name in envs.MazeEnv.REWARDS}, type=str)
 
 
 def parse_hidden(text: str) -> tuple[int, ...]:
@@ -107,7 +110,7 @@ def make_env(env_id: str, env_kwargs: dict):
 
 # The env options of each short name, and the settings it trains with by default (options
 # given on the command line win). Any other gymnasium id takes the maze's defaults.
-ENV_OPTIONS = {"maze": ("dims", "size", "max_steps"), "stack": (), "atari": ("game",)}
+ENV_OPTIONS = {"maze": ("dims", "size", "max_steps", "obs", "reward"), "stack": (), "atari": ("game",)}
 ENV_DEFAULTS = {"maze": man.Config, "stack": man.Config.stack, "atari": man.Config.atari}
 # what the evaluation env adds to the kwargs: Atari evaluates whole games with raw rewards
 EVAL_KWARGS = {"atari": {"training": False}}
@@ -337,6 +340,8 @@ def train(
     dims: int = typer.Option(2, min=1, help="Maze dimensions N (3^N joint actions).", rich_help_panel=MAZE),
     size: int = typer.Option(20, min=2, help="Cells per maze axis.", rich_help_panel=MAZE),
     max_steps: int = typer.Option(40, min=1, help="Maze episode length (truncation).", rich_help_panel=MAZE),
+    obs: Observations = typer.Option("relative", help="Maze observation: 'paper' (position, target), or 'relative', which adds target − position (README: 'Environments'). --preset paper: paper.", rich_help_panel=MAZE),
+    reward: Rewards = typer.Option("distance", help="Maze reward: 'distance' (the paper's shaping) or 'sparse' (+100 at the target, −10 off the grid, 0 otherwise).", rich_help_panel=MAZE),
     game: str = typer.Option("Boxing", help="Atari game: one of Table I's 12, or any ALE game.", rich_help_panel=ATARI),
     agent: Agents = typer.Option(man.Config.agent, help="Agent: MAN, or the flat DQN / Double DQN baselines.", rich_help_panel=ALGORITHM),
     target: Targets = typer.Option(man.Config.target, help="Reading of the MAN target (README: 'The target').", rich_help_panel=ALGORITHM),
@@ -349,9 +354,10 @@ def train(
     target_update_every: int = typer.Option(man.Config.target_update_every, min=0, help="If > 0, hard target copy every that many updates instead of τ.", rich_help_panel=ALGORITHM),
     batch_size: int = typer.Option(man.Config.batch_size, min=1, help="Minibatch size.", rich_help_panel=ALGORITHM),
     buffer_size: int = typer.Option(man.Config.buffer_size, min=1, help="Replay capacity.", rich_help_panel=ALGORITHM),
-    learning_starts: int = typer.Option(man.Config.learning_starts, min=0, help="Steps before the first update.", rich_help_panel=ALGORITHM),
+    learning_starts: int = typer.Option(man.Config.learning_starts, min=0, help="The burn-in: steps of uniformly random actions before the first update.", rich_help_panel=ALGORITHM),
     train_every: int = typer.Option(man.Config.train_every, min=1, help="Environment steps per gradient update.", rich_help_panel=ALGORITHM),
-    eps_decay_steps: int = typer.Option(man.Config.eps_decay_steps, min=0, help="Steps of the linear ε decay 1 → 0.1.", rich_help_panel=ALGORITHM),
+    eps_decay_steps: int = typer.Option(man.Config.eps_decay_steps, min=0, help="Steps of the linear ε decay 1 → 0.1, from --learning-starts on.", rich_help_panel=ALGORITHM),
+    explore: Explorations = typer.Option(man.Config.explore, help="ε-greedy per sub-action ('sub', Algorithm 1) or per joint action ('joint').", rich_help_panel=ALGORITHM),
     loss: Losses = typer.Option(man.Config.loss, help="TD loss (the paper: mse).", rich_help_panel=ALGORITHM),
     steps: int = typer.Option(man.Config.steps, min=1, help="Environment steps.", rich_help_panel=RUN),
     seed: int = typer.Option(man.Config.seed, help="Seed of weights, exploration, replay and env.", rich_help_panel=RUN),
@@ -386,13 +392,16 @@ def train(
     else:
         if env is None:
             fail("give an ENV to train on, or --resume RUN_DIR")
-        env_options = {"dims": dims, "size": size, "max_steps": max_steps, "game": game}
+        if preset.value == "paper" and "obs" not in given:
+            obs = Observations.paper  # the paper's observation goes with the paper's settings
+        env_options = {"dims": dims, "size": size, "max_steps": max_steps, "obs": obs.value, "reward": reward.value,
+                       "game": game}
         env_id, env_kwargs = env_spec(env, env_options, given & set(env_options))
         settings = dict(agent=agent.value, target=target.value, hidden=parse_hidden(hidden),
                         shared_torso=shared_torso, lr=lr, gamma=gamma, tau=tau,
                         target_update_every=target_update_every, batch_size=batch_size,
                         buffer_size=buffer_size, learning_starts=learning_starts, train_every=train_every,
-                        eps_decay_steps=eps_decay_steps, loss=loss.value, steps=steps, seed=seed,
+                        eps_decay_steps=eps_decay_steps, explore=explore.value, loss=loss.value, steps=steps, seed=seed,
                         eval_every=eval_every, eval_episodes=eval_episodes, eval_epsilon=eval_epsilon,
                         device=device, checkpoint_every=checkpoint_every)
         if preset.value == "paper" and env != "maze":
@@ -605,6 +614,23 @@ def comma_list(text: str | None, kind, option: str) -> list | None:
     return values
 
 
+def sweep_options(sweeps: list[str]) -> dict[str, list[str]]:
+    """``["gamma=0.5,0.99", "obs=paper,relative"]`` -> ``{"gamma": ["0.5", "0.99"], ...}``: the
+    'man train' options of ``man compare --sweep`` and their values, as typed."""
+    command = typer.main.get_command(app).commands["train"]
+    options = {param.name for param in command.params if param.param_type_name == "option"}
+    swept = {}
+    for text in sweeps:
+        name, _, values = text.partition("=")
+        name = name.strip().removeprefix("--").replace("-", "_")
+        if not values or name not in options:
+            fail(f"--sweep {text!r}: give OPTION=V1,V2,... with OPTION a 'man train' option (e.g. gamma=0.5,0.99)")
+        if name in COMPARE_OWNS or name in swept:
+            fail(f"--sweep {text!r}: {name} is set by man compare's own options or another --sweep")
+        swept[name] = [value.strip() for value in values.split(",")]
+    return swept
+
+
 class Job(NamedTuple):
     """One run of a comparison: its folder and the 'man train' arguments that make it."""
 
@@ -724,6 +750,7 @@ def compare(
     game: str = typer.Option(None, help="Atari games, comma-separated (atari only)."),
     lr: str = typer.Option(None, help="Learning rates, comma-separated: a sweep (default: the env's)."),
     steps: int = typer.Option(None, min=1, help="Environment steps of every run (default: the env's)."),
+    sweep: list[str] = typer.Option(None, metavar="OPTION=V1,V2", help="Run every value of this 'man train' option, e.g. gamma=0.5,0.99 (repeatable: every combination)."),
     jobs: int = typer.Option(os.cpu_count() or 1, min=1, help="Runs at once, one process each (default: the cores)."),
     out: Path = typer.Option(None, help="Folder of the runs, figures and summary (default: runs/compare-ENV)."),
     force: bool = typer.Option(False, "--force", help="Run again the runs that DIR already holds."),
@@ -752,23 +779,26 @@ def compare(
         fail("--dims only applies to 'man compare maze'")
     if game_list is not None and env != "atari":
         fail("--game only applies to 'man compare atari'")
+    swept = sweep_options(sweep or [])
     out = out or Path("runs") / f"compare-{env}"
     run_steps = steps or ENV_DEFAULTS.get(env, man.Config)().steps
     # every pairing; the target readings are MAN's only
-    grid = [(d, g, a, t, rate, s)
+    grid = [(d, g, a, t, rate, values, s)
             for d, g, a in itertools.product(dims_list or [None], game_list or [None], agent_list)
             for t in (target_list or [None] if a == "man" else [None])
-            for rate, s in itertools.product(lr_list or [None], range(seeds))]
+            for rate, values, s in itertools.product(lr_list or [None], itertools.product(*swept.values()), range(seeds))]
     jobs_all = []
-    for d, g, a, t, rate, s in grid:
+    for d, g, a, t, rate, values, s in grid:
         parts = [env.replace("/", "_").replace(":", "_"), *([f"{d}d"] if d is not None else []),
                  *([g] if g is not None else []), a, *([t] if t is not None else []),
-                 *([f"lr{rate:g}"] if rate is not None else []), f"s{s}"]
+                 *([f"lr{rate:g}"] if rate is not None else []),
+                 *(f"{name.replace('_', '')}{value}" for name, value in zip(swept, values)), f"s{s}"]
         name = "-".join(parts)
         args = [env, "--agent", a, "--seed", str(s), "--out", str(out / name), "--force", "--quiet",
                 *(["--dims", str(d)] if d is not None else []), *(["--game", g] if g is not None else []),
                 *(["--target", t] if t is not None else []), *(["--lr", repr(rate)] if rate is not None else []),
-                *(["--steps", str(steps)] if steps is not None else []), *extra]
+                *(["--steps", str(steps)] if steps is not None else []),
+                *(arg for name, value in zip(swept, values) for arg in (f"--{name.replace('_', '-')}", value)), *extra]
         jobs_all.append(Job(name, out / name, args, run_steps, cost=(d or 1) * (1.5 if a in ("man", "branch") else 1)))
     train_params(jobs_all[0].args)  # a bad option fails here, once, not in every run
     to_run = jobs_all if force else [job for job in jobs_all if not finished_run(job)]
@@ -954,10 +984,18 @@ def draw_comparison(run_dirs: list[Path], out: Path):
         writer = csv.writer(f)
         writer.writerow(header)
         writer.writerows(rows)
+    with open(out / "evaluations.csv", "w", newline="") as f:  # every evaluation, not only the last
+        writer = csv.writer(f)
+        writer.writerow(["env", "agent", "seeds", "step", *(f"{m}_{s}" for m in metrics for s in ("mean", "std"))])
+        for (panel, curve), members in groups.items():
+            for step in sorted({row["step"] for m in members for row in m.evals}):
+                at = [row for m in members for row in m.evals if row["step"] == step]
+                writer.writerow([panel, curve, len(at), int(step),
+                                 *(round(x, 4) for m in metrics for x in mean_std([row.get(m, math.nan) for row in at]))])
     console.print(table)
     total = sum(m.summary["wall_s"] for m in records)
     console.print(f"{len(records)} runs, {total / 60:.1f} core-minutes of training; wrote "
-                  f"{', '.join(str(out / name) for name in [*written, 'summary.csv'])}")
+                  f"{', '.join(str(out / name) for name in [*written, 'summary.csv', 'evaluations.csv'])}")
 
 
 @app.command("plot")

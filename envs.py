@@ -24,9 +24,13 @@ ENVS = {"maze": "man/Maze-v0", "stack": "man/Stack-v0", "atari": "man/Atari-v0"}
 class MazeEnv(gym.Env):
     """The N-dimensional maze (Section V-A): reach the target on a grid of ``size^dims`` cells.
 
-    - Observation: ``(position, target)``, each coordinate scaled from ``[0, size-1]`` to
-      ``[-1, 1]``, float32, shape ``(2 dims,)``. The authors feed raw integers; centred inputs
-      learn far better (README, *Defaults that depart from the paper*).
+    - Observation (``obs="paper"``): ``(position, target)``, each coordinate scaled from
+      ``[0, size-1]`` to ``[-1, 1]``, float32, shape ``(2 dims,)``. The authors feed raw
+      integers; centred inputs learn far better (README, *Defaults that depart from the
+      paper*). ``obs="relative"`` appends ``(target - position) / (size - 1)``, shape
+      ``(3 dims,)``: a linear function of the paper's observation, so it adds no information,
+      only an input in which "this axis is aligned" is one value (0) instead of a relation
+      between two separately scaled inputs.
     - Action: ``MultiDiscrete([3] * dims)``; sub-action k = 0, 1, 2 moves axis k by -1, 0, +1.
     - Reward: +100 on reaching the target (terminated, ``info["is_success"] = True``); -10 for
       a move that would leave the grid (terminated, the position unchanged); otherwise the
@@ -41,10 +45,13 @@ class MazeEnv(gym.Env):
     metadata = {"render_modes": []}
 
     REWARDS = ("distance", "sparse")
+    OBSERVATIONS = ("paper", "relative")
 
-    def __init__(self, dims=2, size=20, max_steps=40, start=None, target=None, reward="distance"):
+    def __init__(self, dims=2, size=20, max_steps=40, start=None, target=None, reward="distance", obs="paper"):
         if reward not in self.REWARDS:
             raise ValueError(f"reward must be one of {', '.join(self.REWARDS)}, not {reward!r}")
+        if obs not in self.OBSERVATIONS:
+            raise ValueError(f"obs must be one of {', '.join(self.OBSERVATIONS)}, not {obs!r}")
         if int(dims) < 1:
             raise ValueError(f"dims must be at least 1, not {dims}")
         if int(size) < 2:
@@ -52,13 +59,14 @@ class MazeEnv(gym.Env):
         if int(max_steps) < 1:
             raise ValueError(f"max_steps must be at least 1, not {max_steps}")
         self.dims, self.size, self.max_steps = int(dims), int(size), int(max_steps)
-        self.reward = reward
+        self.reward, self.obs = reward, obs
         self.fixed_start, self.fixed_target = self._cell(start, "start"), self._cell(target, "target")
         if self.fixed_start is not None and self.fixed_target is not None and np.array_equal(
             self.fixed_start, self.fixed_target
         ):
             raise ValueError("start and target must differ")
-        self.observation_space = spaces.Box(-1.0, 1.0, (2 * self.dims,), np.float32)
+        parts = 2 if obs == "paper" else 3
+        self.observation_space = spaces.Box(-1.0, 1.0, (parts * self.dims,), np.float32)
         self.action_space = spaces.MultiDiscrete([3] * self.dims)
         self.position = self.target = None
         self.t = 0
@@ -72,8 +80,10 @@ class MazeEnv(gym.Env):
         return cell
 
     def _obs(self):
-        cells = np.concatenate([self.position, self.target])
-        return (cells * (2.0 / (self.size - 1)) - 1.0).astype(np.float32)
+        cells = np.concatenate([self.position, self.target]) * (2.0 / (self.size - 1)) - 1.0
+        if self.obs == "relative":
+            cells = np.concatenate([cells, (self.target - self.position) / (self.size - 1)])
+        return cells.astype(np.float32)
 
     def distance(self):
         """Manhattan distance from the position to the target."""

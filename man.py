@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import pickle
 from dataclasses import dataclass, field
 from typing import Callable, NamedTuple
@@ -38,6 +39,7 @@ CHECKPOINT_FORMAT = 2  # bump when Trainer.state_dict changes shape
 AGENTS = ("man", "dqn", "ddqn", "branch")
 TARGETS = ("paper", "code", "chain")
 LOSSES = ("huber", "mse")
+EXPLORATIONS = ("sub", "joint")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -430,6 +432,29 @@ def env_mask(info) -> np.ndarray | None:
     return None if mask is None else np.concatenate(mask).astype(bool)
 
 
+def memory_bytes(device="cpu") -> int | None:
+    """The memory of ``device``: the GPU's, or the machine's RAM (None where unknown)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.get_device_properties(device).total_memory
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def check_flat_head(joint_actions, width, memory):
+    """Raise ValueError, before anything is allocated, if a flat head of ``joint_actions``
+    outputs over ``width`` features cannot be trained in ``memory`` bytes (None: unknown):
+    float32 weights and biases, their gradient, Adam's two moments and the target copy make
+    five copies."""
+    need, have = 5 * 4 * joint_actions * (width + 1), memory
+    if have is not None and need > have:
+        raise ValueError(f"the flat head would have {joint_actions:,} outputs, {joint_actions * (width + 1):,} "
+                         f"parameters: about {need / 1e9:,.1f} GB to train, more than the {have / 1e9:,.1f} GB "
+                         "of this machine; MAN and branch have a head per sub-action instead")
+
+
 class Agent:
     """MAN, DQN, Double DQN and Action Branching as one agent: they differ in the heads and
     the target only.
@@ -443,7 +468,8 @@ class Agent:
       target :func:`branch_target`.
 
     MAN with one sub-action is Double DQN exactly (tested). ``act(obs, explore)`` is ε-greedy
-    per sub-action with ``self.epsilon``, which the training loop schedules. ``obs_dim`` is the
+    with ``self.epsilon``, which the training loop schedules: per sub-action (``explore="sub"``,
+    Algorithm 1) or once per joint action (``"joint"``, as DQN explores). ``obs_dim`` is the
     length of a flat observation, or the (C, H, W) shape of a stack of frames (Nature CNN
     torsos, see :class:`QNetworks`). Where the env gives action masks, acting and every greedy
     max of the targets run over the valid actions only.
@@ -451,18 +477,22 @@ class Agent:
 
     def __init__(self, obs_dim, nvec, agent="man", target="paper", hidden=(128, 128), lr=1e-3,
                  gamma=0.99, tau=0.005, target_update_every=0, loss="huber", device="cpu", seed=0,
-                 shared_torso=False, adam_eps=1e-8):
+                 shared_torso=False, adam_eps=1e-8, explore="sub"):
         if agent not in AGENTS:
             raise ValueError(f"unknown agent {agent!r}; choose one of {', '.join(AGENTS)}")
         if target not in TARGETS:
             raise ValueError(f"unknown target {target!r}; choose one of {', '.join(TARGETS)}")
         if loss not in LOSSES:
             raise ValueError(f"unknown loss {loss!r}; choose one of {', '.join(LOSSES)}")
-        self.kind, self.target, self.loss = agent, target, loss
+        if explore not in EXPLORATIONS:
+            raise ValueError(f"unknown exploration {explore!r}; choose one of {', '.join(EXPLORATIONS)}")
+        self.kind, self.target, self.loss, self.explore = agent, target, loss, explore
         self.factored = agent in ("man", "branch")  # a head per sub-action, not one flat head
         self.env_nvec = tuple(int(K) for K in nvec)
         self.nvec = self.env_nvec if self.factored else (math.prod(self.env_nvec),)
         self.n = len(self.nvec)
+        if not self.factored:
+            check_flat_head(self.nvec[0], hidden[-1], memory_bytes(device))
         self.gamma, self.tau, self.target_update_every = gamma, tau, target_update_every
         self.device = torch.device(device)
         branch = agent == "branch"
@@ -494,7 +524,8 @@ class Agent:
     @torch.no_grad()
     def act(self, obs, explore=True, mask=None) -> np.ndarray:
         """Choose ``a^1, ..., a^n`` one after another (Algorithm 1, lines 5-7), ε-greedily per
-        sub-action; returns the env action (sub-actions, whatever head the agent has).
+        sub-action or per joint action (``self.explore``); returns the env action (sub-actions,
+        whatever head the agent has).
         ``mask``: the valid sub-actions, :func:`env_mask` of the env's info, or None."""
         net = self.q_online
         s = torch.as_tensor(np.asarray(obs), device=self.device)[None]  # (1, *obs_shape)
@@ -502,8 +533,10 @@ class Agent:
         phi = None  # (n, 1, F), computed at the first greedy choice: a CNN costs milliseconds
         u = torch.zeros((1, net.width), device=self.device)  # the codes still empty
         a = []
+        # "joint": one draw for the whole action; "sub": one per sub-action (the same for DQN)
+        joint = explore and self.explore == "joint" and self.rng.random() < self.epsilon
         for k, K in enumerate(self.nvec):
-            if explore and self.rng.random() < self.epsilon:
+            if joint or explore and self.explore == "sub" and self.rng.random() < self.epsilon:
                 if valid is None:
                     a.append(int(self.rng.integers(K)))
                 else:  # uniformly among the valid ones
@@ -846,15 +879,19 @@ class Config:
     buffer_size: int = 100_000
     """Replay capacity."""
     learning_starts: int = 1_000
-    """Steps of experience before the first update. The authors' code: a 10k random burn-in."""
+    """The burn-in: steps of uniformly random (valid) actions before the first update; ε
+    decays from there. The authors' code: a 10k random burn-in."""
     train_every: int = 1
     """Environment steps per gradient update."""
     eps_start: float = 1.0
-    """ε at step 0 (per sub-action)."""
+    """ε at the end of the burn-in, step ``learning_starts``."""
     eps_end: float = 0.1
     """ε after the decay."""
     eps_decay_steps: int = 10_000
-    """Steps of the linear decay of ε."""
+    """Steps of the linear decay of ε, from step ``learning_starts`` on."""
+    explore: str = "sub"
+    """ε-greedy per sub-action (``sub``, Algorithm 1) or per joint action (``joint``, one
+    draw: the whole action random or the whole greedy chain). The flat agents: the same."""
     loss: str = "huber"
     """``huber`` or ``mse``. The paper uses MSE; Huber learns the maze far better (README,
     *Defaults that depart from the paper*)."""
@@ -903,7 +940,7 @@ class Config:
 
     def validate(self):
         """Raise ValueError naming the first setting that cannot run."""
-        choices = {"agent": AGENTS, "target": TARGETS, "loss": LOSSES}
+        choices = {"agent": AGENTS, "target": TARGETS, "loss": LOSSES, "explore": EXPLORATIONS}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, not {getattr(self, name)!r}")
@@ -970,7 +1007,8 @@ def make_agent(env, config: Config) -> Agent:
     obs_shape, nvec = env_spaces(env)
     return Agent(obs_shape, nvec, config.agent, config.target, config.hidden, config.lr,
                  config.gamma, config.tau, config.target_update_every, config.loss,
-                 resolve_device(config.device), config.seed, config.shared_torso, config.adam_eps)
+                 resolve_device(config.device), config.seed, config.shared_torso, config.adam_eps,
+                 config.explore)
 
 
 def make_buffer(capacity, obs_shape, nvec, masked) -> "ReplayBuffer | FrameReplayBuffer":
@@ -1083,7 +1121,9 @@ class Trainer:
         while self.step < c.steps:
             if stop is not None and stop():
                 return None
-            agent.epsilon = linear_schedule(self.step, c.eps_start, c.eps_end, c.eps_decay_steps)
+            # the burn-in is uniformly random (ε = 1); the decay starts where learning does
+            agent.epsilon = 1.0 if self.step < c.learning_starts else linear_schedule(
+                self.step - c.learning_starts, c.eps_start, c.eps_end, c.eps_decay_steps)
             a = agent.act(self.obs, mask=self.mask)
             obs_next, reward, terminated, truncated, info = self.env.step(env_action(self.env.action_space, a))
             mask_next = env_mask(info)

@@ -30,7 +30,7 @@ def run_dir(tmp_path_factory):
 def test_train_writes_every_file_of_the_run_folder(run_dir):
     assert sorted(p.name for p in run_dir.iterdir()) == sorted(cli.RUN_FILES)
     config = json.loads((run_dir / "config.json").read_text())
-    assert config["env_id"] == "man/Maze-v0" and config["env_kwargs"] == {"dims": 3, "size": 20, "max_steps": 40}
+    assert config["env_id"] == "man/Maze-v0" and config["env_kwargs"] == {"dims": 3, "size": 20, "max_steps": 40, "obs": "relative", "reward": "distance"}
     assert config["hidden"] == [16] and config["steps"] == 300 and config["gamma"] == 0.99
     assert set(config["versions"]) == {"python", "torch", "gymnasium", "man"}
     with open(run_dir / "metrics.csv") as f:
@@ -68,6 +68,7 @@ def test_paper_preset_gives_the_paper_network_and_explicit_options_win(tmp_path)
     paper = json.loads((tmp_path / "a" / "config.json").read_text())
     assert (paper["hidden"], paper["loss"], paper["learning_starts"]) == ([256, 512, 256], "mse", 10_000)
     assert (paper["gamma"], paper["tau"], paper["batch_size"], paper["eps_decay_steps"]) == (0.99, 0.005, 32, 10_000)
+    assert (paper["explore"], paper["env_kwargs"]["obs"], paper["env_kwargs"]["reward"]) == ("sub", "paper", "distance")
     man_("train", "maze", "--preset", "paper", "--hidden", "32,32", "--steps", 20, "--eval-episodes", 1,
          "--out", tmp_path / "b", "--quiet")
     assert json.loads((tmp_path / "b" / "config.json").read_text())["hidden"] == [32, 32]
@@ -120,6 +121,10 @@ BAD_TRAIN = {
     "preset unknown": ["maze", "--preset", "nature"],
     "tau above 1": ["maze", "--tau", "2"],
     "lr malformed": ["maze", "--lr", "fast"],
+    "obs unknown": ["maze", "--obs", "pixels"],
+    "reward unknown": ["maze", "--reward", "goal"],
+    "explore unknown": ["maze", "--explore", "none"],
+    "flat head too large": ["maze", "--dims", "18", "--agent", "dqn"],
 }
 
 
@@ -133,6 +138,22 @@ def test_bad_train_input_is_one_line_and_exit_2(args, tmp_path):
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "error" in lines[0], result.stderr
     assert not out.exists()  # nothing written
+
+
+def test_a_flat_head_too_large_is_refused_saying_how_large(tmp_path):
+    result = man_("train", "maze", "--dims", 18, "--agent", "ddqn", "--out", tmp_path / "r")
+    assert result.exit_code == 2 and not (tmp_path / "r").exists()
+    # 3^18 joint actions over the 129 inputs of the last layer (128 + the bias)
+    assert "387,420,489 outputs, 49,977,243,081 parameters" in result.stderr
+
+
+def test_maze_observation_and_reward_options_reach_the_env(tmp_path):
+    result = man_("train", "maze", "--obs", "paper", "--reward", "sparse", "--explore", "joint", "--out", tmp_path / "r", *SHORT)
+    assert result.exit_code == 0, result.output
+    config = json.loads((tmp_path / "r" / "config.json").read_text())
+    assert (config["env_kwargs"]["obs"], config["env_kwargs"]["reward"], config["explore"]) == ("paper", "sparse", "joint")
+    with open(tmp_path / "r" / "metrics.csv") as f:  # sparse: every return is 100, -10 or 0
+        assert {float(row["return"]) for row in csv.DictReader(f)} <= {100.0, -10.0, 0.0}
 
 
 def test_out_onto_an_existing_run_needs_force(run_dir):
@@ -232,6 +253,14 @@ def test_compare_runs_every_pairing_as_a_run_folder(comparison):
     finals = [json.loads((out / f"maze-2d-man-s{s}" / "summary.json").read_text())["mean_return"] for s in (0, 1)]
     assert float(rows[0]["mean_return_mean"]) == pytest.approx(sum(finals) / 2, abs=1e-3)
     assert "8 runs" in output
+    with open(out / "evaluations.csv") as f:  # every evaluation's mean over the seeds
+        evaluations = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in evaluations if r["agent"] == "MAN" and r["env"] == "maze 2-D"] == [100, 200, 300]
+    at_200 = []
+    for s in (0, 1):
+        with open(out / f"maze-2d-man-s{s}" / "eval.csv") as f:
+            at_200 += [float(row["success_rate"]) for row in csv.DictReader(f) if row["step"] == "200"]
+    assert float(evaluations[1]["success_rate_mean"]) == pytest.approx(sum(at_200) / 2, abs=1e-4)
 
 
 def test_compare_reuses_finished_runs_and_plot_redraws(comparison):
@@ -255,8 +284,23 @@ def test_compare_reuses_finished_runs_and_plot_redraws(comparison):
     (["maze", "--agents", "man,sarsa"], "unknown agent 'sarsa'"),
     (["maze", "--seed", "3"], "--seed is not a 'man train' option here"),
     (["maze", "--no-such-option", "1"], "No such option"),
+    (["maze", "--sweep", "gamma"], "give OPTION=V1,V2"),
+    (["maze", "--sweep", "warp=1,2"], "give OPTION=V1,V2"),
+    (["maze", "--sweep", "seed=1,2"], "set by man compare's own options"),
+    (["maze", "--sweep", "gamma=0.5", "--sweep", "gamma=0.9"], "set by man compare's own options or another --sweep"),
 ])
 def test_compare_refuses_bad_options(tmp_path, args, message):
     result = man_("compare", *args, "--out", tmp_path / "c")
     assert result.exit_code == 2 and message in result.output, result.output
     assert not (tmp_path / "c").exists()
+
+
+def test_compare_sweep_runs_every_combination(tmp_path):
+    out = tmp_path / "c"
+    result = man_("compare", "maze", "--agents", "man", "--seeds", 1, "--sweep", "gamma=0,0.5", "--sweep", "obs=paper,relative",
+                  "--out", out, "--steps", 50, "--eval-episodes", 1, "--learning-starts", 10, "--hidden", 8)
+    assert result.exit_code == 0, result.output
+    for gamma in ("0", "0.5"):
+        for obs in ("paper", "relative"):
+            config = json.loads((out / f"maze-man-gamma{gamma}-obs{obs}-s0" / "config.json").read_text())
+            assert (config["gamma"], config["env_kwargs"]["obs"]) == (float(gamma), obs)

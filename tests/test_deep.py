@@ -435,3 +435,28 @@ def test_exploration_is_uniform_per_sub_action_with_probability_epsilon():
             if epsilon == 1.0:
                 expected = np.full(K, 1 / K)
             np.testing.assert_allclose(frequency, expected, atol=0.04)
+
+
+def test_joint_exploration_takes_the_whole_greedy_chain_or_a_uniform_joint_action():
+    agent = man.Agent(obs_dim=3, nvec=(3, 4), hidden=(8,), seed=0, explore="joint")
+    obs = np.array([0.3, -0.2, 0.5], np.float32)
+    greedy = agent.act(obs, explore=False)
+    agent.epsilon = 0.5
+    acts = np.array([agent.act(obs) for _ in range(4000)])
+    frequency = np.bincount(acts[:, 0] * 4 + acts[:, 1], minlength=12) / len(acts)
+    # the greedy joint action 1 − ε + ε/12, each of the 11 others ε/12; per sub-action the
+    # greedy one would come only (1 − ε + ε/3)(1 − ε + ε/4) ≈ 0.42 of the time
+    expected = np.full(12, 0.5 / 12)
+    expected[greedy[0] * 4 + greedy[1]] += 0.5
+    np.testing.assert_allclose(frequency, expected, atol=0.03)
+
+
+def test_a_flat_head_that_does_not_fit_is_refused_before_it_is_allocated():
+    # 1,000 outputs over 99 features: 100,000 parameters, 5 float32 copies = 2,000,000 bytes
+    man.check_flat_head(1_000, 99, memory=2_000_000)
+    man.check_flat_head(1_000, 99, memory=None)
+    with pytest.raises(ValueError, match="1,000 outputs, 100,000 parameters: about 0.0 GB"):
+        man.check_flat_head(1_000, 99, memory=1_999_999)
+    with pytest.raises(ValueError, match="387,420,489 outputs"):  # the 18-D maze: about 1 TB
+        man.Agent(obs_dim=36, nvec=(3,) * 18, agent="dqn", hidden=(128, 128))
+    man.Agent(obs_dim=36, nvec=(3,) * 18, agent="man", hidden=(128, 128))  # 3 outputs per head

@@ -31,6 +31,18 @@ def test_observation_is_position_and_target_scaled_to_minus_one_one():
     assert info["is_success"] is False
 
 
+def test_relative_observation_appends_target_minus_position():
+    env = envs.MazeEnv(2, size=5, start=(0, 4), target=(2, 0), obs="relative")
+    check_env(env, skip_render_check=True)
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space.shape == (6,)
+    assert obs.tolist() == [-1.0, 1.0, 0.0, -1.0, 0.5, -1.0]  # (2 - 0) / 4, (0 - 4) / 4
+    obs, *_ = env.step([UP, STAY])
+    assert obs.tolist() == [-0.5, 1.0, 0.0, -1.0, 0.25, -1.0]
+    with pytest.raises(ValueError, match="obs must be one of paper, relative"):
+        envs.MazeEnv(2, obs="diff")
+
+
 def test_distance_reward():
     env = envs.MazeEnv(2, size=10, start=(5, 5), target=(8, 1))
     env.reset(seed=0)

@@ -88,11 +88,39 @@ def test_epsilon_follows_its_schedule_step_by_step():
     assert man.linear_schedule(10, 1.0, 0.2, 10) == pytest.approx(0.2)
     assert man.linear_schedule(25, 1.0, 0.2, 10) == pytest.approx(0.2)  # then it stays
     assert man.linear_schedule(3, 1.0, 0.2, 0) == 0.2
-    trainer = walk_trainer(Walk(truncate_at=3), steps=20, eps_start=1.0, eps_end=0.2, eps_decay_steps=10)
+    trainer = walk_trainer(Walk(truncate_at=3), steps=30, eps_start=0.9, eps_end=0.2, eps_decay_steps=10)
     seen = []  # stop() is asked before step t; ε was last set for step t - 1
     trainer.run(stop=lambda: seen.append(trainer.agent.epsilon) and False)
-    expected = [1.0] + [1.0 - 0.8 * min(t / 10, 1.0) for t in range(19)]
+    # 1 during the burn-in (learning_starts = 10), then 0.9 -> 0.2 over the next 10 steps
+    expected = [1.0] + [1.0 if t < 10 else 0.9 - 0.7 * min((t - 10) / 10, 1.0) for t in range(29)]
     assert seen == pytest.approx(expected)
+
+
+class Still(gym.Env):
+    """Two sub-actions of 3 that do nothing: the observation never changes, so the greedy
+    action never does either while the net is not updated."""
+
+    observation_space = gym.spaces.Box(-1, 1, (2,), np.float32)
+    action_space = gym.spaces.MultiDiscrete([3, 3])
+
+    def reset(self, *, seed=None, options=None):
+        return np.full(2, 0.5, np.float32), {}
+
+    def step(self, action):
+        return np.full(2, 0.5, np.float32), 0.0, False, False, {}
+
+
+def test_the_burn_in_is_uniformly_random_and_greedy_after_it_at_epsilon_zero():
+    # no update happens (train_every > steps): after the burn-in the greedy action is one action
+    config = man.Config(steps=1_000, learning_starts=900, train_every=10_000, eps_start=0.0, eps_end=0.0,
+                        eval_every=0, eval_episodes=1, hidden=(8,))
+    trainer = man.Trainer(Still(), config, eval_env=Walk(truncate_at=1))
+    trainer.run()
+    joint = trainer.buffer.a[:1_000, 0] * 3 + trainer.buffer.a[:1_000, 1]
+    frequency = np.bincount(joint[:900], minlength=9) / 900
+    np.testing.assert_allclose(frequency, np.full(9, 1 / 9), atol=0.04)  # std of each: 0.01
+    greedy = trainer.agent.act(np.full(2, 0.5, np.float32), explore=False)
+    assert (joint[900:] == greedy[0] * 3 + greedy[1]).all()
 
 
 def test_the_run_uses_its_tau():
