@@ -648,7 +648,7 @@ def train_params(args: list[str]) -> dict:
     try:
         ctx = command.make_context("train", list(args))
     except ClickException as error:
-        fail(f"{error.format_message()} (in the options given to every run)")
+        fail(f"{error.format_message()} (in the options of the runs)")
     return {name: value.value if isinstance(value, enum.Enum) else value for name, value in ctx.params.items()
             if ctx.get_parameter_source(name).name != "DEFAULT"}
 
@@ -800,7 +800,8 @@ def compare(
                 *(["--steps", str(steps)] if steps is not None else []),
                 *(arg for name, value in zip(swept, values) for arg in (f"--{name.replace('_', '-')}", value)), *extra]
         jobs_all.append(Job(name, out / name, args, run_steps, cost=(d or 1) * (1.5 if a in ("man", "branch") else 1)))
-    train_params(jobs_all[0].args)  # a bad option fails here, once, not in every run
+    for job in jobs_all:  # a bad option or value fails here, once, not in the runs
+        train_params(job.args)
     to_run = jobs_all if force else [job for job in jobs_all if not finished_run(job)]
     reused = len(jobs_all) - len(to_run)
     console.print(f"[bold]man compare {env}[/]: {len(jobs_all)} runs in {out}"

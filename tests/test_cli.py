@@ -288,6 +288,7 @@ def test_compare_reuses_finished_runs_and_plot_redraws(comparison):
     (["maze", "--sweep", "warp=1,2"], "give OPTION=V1,V2"),
     (["maze", "--sweep", "seed=1,2"], "set by man compare's own options"),
     (["maze", "--sweep", "gamma=0.5", "--sweep", "gamma=0.9"], "set by man compare's own options or another --sweep"),
+    (["maze", "--sweep", "gamma=0.5,fast"], "Invalid value for '--gamma'"),
 ])
 def test_compare_refuses_bad_options(tmp_path, args, message):
     result = man_("compare", *args, "--out", tmp_path / "c")
