@@ -108,10 +108,23 @@ def make_env(env_id: str, env_kwargs: dict):
         fail(f"cannot make env {env_id!r}: {error}")
 
 
-# The env options of each short name, and the settings it trains with by default (options
-# given on the command line win). Any other gymnasium id takes the maze's defaults.
+# The env options of each short name, and the settings it trains with by default, given its
+# env options (options given on the command line win). The maze's tuned defaults are for its
+# shaped reward; the sparse maze, where only bootstrapping carries the reward back, keeps the
+# general defaults (γ 0.99), as does any other gymnasium id.
 ENV_OPTIONS = {"maze": ("dims", "size", "max_steps", "obs", "reward"), "stack": (), "atari": ("game",)}
-ENV_DEFAULTS = {"maze": man.Config, "stack": man.Config.stack, "atari": man.Config.atari}
+ENV_DEFAULTS = {"maze": lambda kwargs: man.Config.maze() if kwargs.get("reward", "distance") == "distance" else man.Config(),
+                "stack": lambda kwargs: man.Config.stack(), "atari": lambda kwargs: man.Config.atari()}
+
+
+MAZE_DEFAULTS = man.Config.maze()  # what 'man train --help' shows
+
+
+def default_config(name: str, preset: str, env_kwargs: dict) -> man.Config:
+    """The settings of ``man train NAME`` before the options typed beside it."""
+    if preset == "paper":
+        return man.Config.paper()
+    return ENV_DEFAULTS[name](env_kwargs) if name in ENV_DEFAULTS else man.Config()
 # what the evaluation env adds to the kwargs: Atari evaluates whole games with raw rewards
 EVAL_KWARGS = {"atari": {"training": False}}
 
@@ -343,28 +356,28 @@ def train(
     obs: Observations = typer.Option("relative", help="Maze observation: 'paper' (position, target), or 'relative', which adds target − position (README: 'Environments'). --preset paper: paper.", rich_help_panel=MAZE),
     reward: Rewards = typer.Option("distance", help="Maze reward: 'distance' (the paper's shaping) or 'sparse' (+100 at the target, −10 off the grid, 0 otherwise).", rich_help_panel=MAZE),
     game: str = typer.Option("Boxing", help="Atari game: one of Table I's 12, or any ALE game.", rich_help_panel=ATARI),
-    agent: Agents = typer.Option(man.Config.agent, help="Agent: MAN, or the flat DQN / Double DQN baselines.", rich_help_panel=ALGORITHM),
-    target: Targets = typer.Option(man.Config.target, help="Reading of the MAN target (README: 'The target').", rich_help_panel=ALGORITHM),
-    preset: Presets = typer.Option("default", help="Maze only. 'paper': the paper's 256-512-256 nets, MSE and 10k burn-in; options given beside it win.", rich_help_panel=ALGORITHM),
-    hidden: str = typer.Option(",".join(map(str, man.Config.hidden)), help="Hidden widths of each Q-network's head, comma-separated.", rich_help_panel=ALGORITHM),
-    shared_torso: bool = typer.Option(man.Config.shared_torso, "--shared-torso", help="Atari: one CNN torso for all sub-action heads.", rich_help_panel=ALGORITHM),
-    lr: float = typer.Option(man.Config.lr, help="Adam learning rate.", rich_help_panel=ALGORITHM),
-    gamma: float = typer.Option(man.Config.gamma, help="Discount γ.", rich_help_panel=ALGORITHM),
-    tau: float = typer.Option(man.Config.tau, help="Soft target update τ.", rich_help_panel=ALGORITHM),
-    target_update_every: int = typer.Option(man.Config.target_update_every, min=0, help="If > 0, hard target copy every that many updates instead of τ.", rich_help_panel=ALGORITHM),
-    batch_size: int = typer.Option(man.Config.batch_size, min=1, help="Minibatch size.", rich_help_panel=ALGORITHM),
-    buffer_size: int = typer.Option(man.Config.buffer_size, min=1, help="Replay capacity.", rich_help_panel=ALGORITHM),
-    learning_starts: int = typer.Option(man.Config.learning_starts, min=0, help="The burn-in: steps of uniformly random actions before the first update.", rich_help_panel=ALGORITHM),
-    train_every: int = typer.Option(man.Config.train_every, min=1, help="Environment steps per gradient update.", rich_help_panel=ALGORITHM),
-    eps_decay_steps: int = typer.Option(man.Config.eps_decay_steps, min=0, help="Steps of the linear ε decay 1 → 0.1, from --learning-starts on.", rich_help_panel=ALGORITHM),
-    explore: Explorations = typer.Option(man.Config.explore, help="ε-greedy per sub-action ('sub', Algorithm 1) or per joint action ('joint').", rich_help_panel=ALGORITHM),
-    loss: Losses = typer.Option(man.Config.loss, help="TD loss (the paper: mse).", rich_help_panel=ALGORITHM),
-    steps: int = typer.Option(man.Config.steps, min=1, help="Environment steps.", rich_help_panel=RUN),
-    seed: int = typer.Option(man.Config.seed, help="Seed of weights, exploration, replay and env.", rich_help_panel=RUN),
-    eval_every: int = typer.Option(man.Config.eval_every, min=0, help="Greedy evaluation every that many steps (0: at the end only).", rich_help_panel=RUN),
-    eval_episodes: int = typer.Option(man.Config.eval_episodes, min=1, help="Episodes per evaluation.", rich_help_panel=RUN),
-    eval_epsilon: float = typer.Option(man.Config.eval_epsilon, min=0.0, max=1.0, help="ε of the evaluation episodes (0: greedy).", rich_help_panel=RUN),
-    device: str = typer.Option(man.Config.device, help="auto, cpu or cuda.", rich_help_panel=RUN),
+    agent: Agents = typer.Option(MAZE_DEFAULTS.agent, help="Agent: MAN, or the flat DQN / Double DQN baselines.", rich_help_panel=ALGORITHM),
+    target: Targets = typer.Option(MAZE_DEFAULTS.target, help="Reading of the MAN target (README: 'The target').", rich_help_panel=ALGORITHM),
+    preset: Presets = typer.Option("default", help="Maze only. 'paper': the paper's 256-512-256 nets, MSE, γ 0.99, 10k burn-in and observation; options given beside it win.", rich_help_panel=ALGORITHM),
+    hidden: str = typer.Option(",".join(map(str, MAZE_DEFAULTS.hidden)), help="Hidden widths of each Q-network's head, comma-separated.", rich_help_panel=ALGORITHM),
+    shared_torso: bool = typer.Option(MAZE_DEFAULTS.shared_torso, "--shared-torso", help="Atari: one CNN torso for all sub-action heads.", rich_help_panel=ALGORITHM),
+    lr: float = typer.Option(MAZE_DEFAULTS.lr, help="Adam learning rate.", rich_help_panel=ALGORITHM),
+    gamma: float = typer.Option(MAZE_DEFAULTS.gamma, help="Discount γ.", rich_help_panel=ALGORITHM),
+    tau: float = typer.Option(MAZE_DEFAULTS.tau, help="Soft target update τ.", rich_help_panel=ALGORITHM),
+    target_update_every: int = typer.Option(MAZE_DEFAULTS.target_update_every, min=0, help="If > 0, hard target copy every that many updates instead of τ.", rich_help_panel=ALGORITHM),
+    batch_size: int = typer.Option(MAZE_DEFAULTS.batch_size, min=1, help="Minibatch size.", rich_help_panel=ALGORITHM),
+    buffer_size: int = typer.Option(MAZE_DEFAULTS.buffer_size, min=1, help="Replay capacity.", rich_help_panel=ALGORITHM),
+    learning_starts: int = typer.Option(MAZE_DEFAULTS.learning_starts, min=0, help="The burn-in: steps of uniformly random actions before the first update.", rich_help_panel=ALGORITHM),
+    train_every: int = typer.Option(MAZE_DEFAULTS.train_every, min=1, help="Environment steps per gradient update.", rich_help_panel=ALGORITHM),
+    eps_decay_steps: int = typer.Option(MAZE_DEFAULTS.eps_decay_steps, min=0, help="Steps of the linear ε decay 1 → 0.1, from --learning-starts on.", rich_help_panel=ALGORITHM),
+    explore: Explorations = typer.Option(MAZE_DEFAULTS.explore, help="ε-greedy per sub-action ('sub', Algorithm 1) or per joint action ('joint').", rich_help_panel=ALGORITHM),
+    loss: Losses = typer.Option(MAZE_DEFAULTS.loss, help="TD loss (the paper: mse).", rich_help_panel=ALGORITHM),
+    steps: int = typer.Option(MAZE_DEFAULTS.steps, min=1, help="Environment steps.", rich_help_panel=RUN),
+    seed: int = typer.Option(MAZE_DEFAULTS.seed, help="Seed of weights, exploration, replay and env.", rich_help_panel=RUN),
+    eval_every: int = typer.Option(MAZE_DEFAULTS.eval_every, min=0, help="Greedy evaluation every that many steps (0: at the end only).", rich_help_panel=RUN),
+    eval_episodes: int = typer.Option(MAZE_DEFAULTS.eval_episodes, min=1, help="Episodes per evaluation.", rich_help_panel=RUN),
+    eval_epsilon: float = typer.Option(MAZE_DEFAULTS.eval_epsilon, min=0.0, max=1.0, help="ε of the evaluation episodes (0: greedy).", rich_help_panel=RUN),
+    device: str = typer.Option(MAZE_DEFAULTS.device, help="auto, cpu or cuda.", rich_help_panel=RUN),
     threads: int = typer.Option(1, min=1, help="torch CPU threads (1 is fastest for these small nets).", rich_help_panel=RUN),
     checkpoint_every: int = typer.Option(10_000, min=0, help="Write checkpoint.pt every that many steps (0: only on Ctrl-C).", rich_help_panel=RUN),
     resume: Path = typer.Option(None, help="Continue this run folder from its checkpoint; only --steps (raised) and --quiet may be given beside it.", rich_help_panel=RUN),
@@ -374,8 +387,8 @@ def train(
 ):
     """Train an agent on an env; writes a run folder (README: 'The run folder').
 
-    The defaults shown are the maze's; stack and atari train with the paper's settings for them
-    unless an option is given (README: 'Environments').
+    The defaults shown are the maze's; stack and atari train with the paper's settings for them,
+    any other env with man.Config's, unless an option is given (README: 'Environments').
     """
     given = {name for name in ctx.params if ctx.get_parameter_source(name).name != "DEFAULT"}
     if resume is not None:
@@ -406,8 +419,7 @@ def train(
                         device=device, checkpoint_every=checkpoint_every)
         if preset.value == "paper" and env != "maze":
             fail(f"--preset paper is the maze's; {env!r} trains with its own defaults (README: 'Environments')")
-        defaults = man.Config.paper() if preset.value == "paper" else ENV_DEFAULTS.get(env, man.Config)()
-        defaults = dataclasses.asdict(defaults)
+        defaults = dataclasses.asdict(default_config(env, preset.value, env_kwargs))
         # the CLI checkpoints every 10k steps unless told otherwise, or unless the env's defaults
         # ask for less often (Atari: its replay memory makes a checkpoint gigabytes)
         settings.update({name: defaults[name] for name in settings
@@ -781,7 +793,6 @@ def compare(
         fail("--game only applies to 'man compare atari'")
     swept = sweep_options(sweep or [])
     out = out or Path("runs") / f"compare-{env}"
-    run_steps = steps or ENV_DEFAULTS.get(env, man.Config)().steps
     # every pairing; the target readings are MAN's only
     grid = [(d, g, a, t, rate, values, s)
             for d, g, a in itertools.product(dims_list or [None], game_list or [None], agent_list)
@@ -799,9 +810,10 @@ def compare(
                 *(["--target", t] if t is not None else []), *(["--lr", repr(rate)] if rate is not None else []),
                 *(["--steps", str(steps)] if steps is not None else []),
                 *(arg for name, value in zip(swept, values) for arg in (f"--{name.replace('_', '-')}", value)), *extra]
+        params = train_params(args)  # a bad option or value fails here, once, not in the runs
+        run_steps = params.get("steps") or default_config(env, params.get("preset", "default"), {
+            "reward": params.get("reward", "distance")}).steps
         jobs_all.append(Job(name, out / name, args, run_steps, cost=(d or 1) * (1.5 if a in ("man", "branch") else 1)))
-    for job in jobs_all:  # a bad option or value fails here, once, not in the runs
-        train_params(job.args)
     to_run = jobs_all if force else [job for job in jobs_all if not finished_run(job)]
     reused = len(jobs_all) - len(to_run)
     console.print(f"[bold]man compare {env}[/]: {len(jobs_all)} runs in {out}"

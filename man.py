@@ -913,6 +913,14 @@ class Config:
     """``auto`` (cuda when available), ``cpu`` or ``cuda``."""
 
     @classmethod
+    def maze(cls, **overrides) -> "Config":
+        """The maze's defaults (``man train maze``), chosen by a sweep over γ and the maze's
+        observation on the 6-D maze (REPRODUCTION.md, *The maze defaults*): γ 0.5 and 60k
+        steps, with the ``relative`` observation of the env. The shaped reward makes the
+        myopic policy optimal, and at γ 0.99 the value gaps between moves drown in TD noise."""
+        return cls(**{"gamma": 0.5, "steps": 60_000, **overrides})
+
+    @classmethod
     def paper(cls, **overrides) -> "Config":
         """The paper's maze setting (Section V-A and the authors' code): 256-512-256, MSE,
         a 10k-step burn-in."""

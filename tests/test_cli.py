@@ -31,7 +31,7 @@ def test_train_writes_every_file_of_the_run_folder(run_dir):
     assert sorted(p.name for p in run_dir.iterdir()) == sorted(cli.RUN_FILES)
     config = json.loads((run_dir / "config.json").read_text())
     assert config["env_id"] == "man/Maze-v0" and config["env_kwargs"] == {"dims": 3, "size": 20, "max_steps": 40, "obs": "relative", "reward": "distance"}
-    assert config["hidden"] == [16] and config["steps"] == 300 and config["gamma"] == 0.99
+    assert config["hidden"] == [16] and config["steps"] == 300 and config["gamma"] == 0.5
     assert set(config["versions"]) == {"python", "torch", "gymnasium", "man"}
     with open(run_dir / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
@@ -82,6 +82,7 @@ def test_module_colon_id_and_any_discrete_env(tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(tmp_path))
     result = man_("train", "my_envs:MyWalk-v0", "--out", tmp_path / "r", *SHORT)
     assert result.exit_code == 0, result.output
+    assert json.loads((tmp_path / "r" / "config.json").read_text())["gamma"] == 0.99  # not the maze's 0.5
     assert man_("eval", tmp_path / "r").exit_code == 0
 
 
@@ -152,6 +153,7 @@ def test_maze_observation_and_reward_options_reach_the_env(tmp_path):
     assert result.exit_code == 0, result.output
     config = json.loads((tmp_path / "r" / "config.json").read_text())
     assert (config["env_kwargs"]["obs"], config["env_kwargs"]["reward"], config["explore"]) == ("paper", "sparse", "joint")
+    assert config["gamma"] == 0.99  # the maze's γ 0.5 is for its shaped reward only
     with open(tmp_path / "r" / "metrics.csv") as f:  # sparse: every return is 100, -10 or 0
         assert {float(row["return"]) for row in csv.DictReader(f)} <= {100.0, -10.0, 0.0}
 
