@@ -115,9 +115,9 @@ def make_env(env_id: str, env_kwargs: dict):
 ENV_OPTIONS = {"maze": ("dims", "size", "max_steps", "obs", "reward"), "stack": (), "atari": ("game",)}
 ENV_DEFAULTS = {"maze": lambda kwargs: man.Config.maze() if kwargs.get("reward", "distance") == "distance" else man.Config(),
                 "stack": lambda kwargs: man.Config.stack(), "atari": lambda kwargs: man.Config.atari()}
-
-
 MAZE_DEFAULTS = man.Config.maze()  # what 'man train --help' shows
+# what the evaluation env adds to the kwargs: Atari evaluates whole games with raw rewards
+EVAL_KWARGS = {"atari": {"training": False}}
 
 
 def default_config(name: str, preset: str, env_kwargs: dict) -> man.Config:
@@ -125,8 +125,6 @@ def default_config(name: str, preset: str, env_kwargs: dict) -> man.Config:
     if preset == "paper":
         return man.Config.paper()
     return ENV_DEFAULTS[name](env_kwargs) if name in ENV_DEFAULTS else man.Config()
-# what the evaluation env adds to the kwargs: Atari evaluates whole games with raw rewards
-EVAL_KWARGS = {"atari": {"training": False}}
 
 
 def eval_env_kwargs(name: str, env_kwargs: dict) -> dict:

@@ -238,6 +238,9 @@ MUTANTS = [
            "            agent.epsilon = 1.0 if self.step < c.learning_starts else linear_schedule(\n"
            "                self.step - c.learning_starts, c.eps_start, c.eps_end, c.eps_decay_steps)\n",
            "", TRAINING, LEARNING),
+    mutant("maze-defaults-paper-gamma", "the maze's defaults keep the paper's γ 0.99", "man.py",
+           'return cls(**{"gamma": 0.5, "steps": 60_000, **overrides})',
+           'return cls(**{"gamma": 0.99, "steps": 60_000, **overrides})', LEARNING),
     mutant("burn-in-not-random", "the burn-in follows the ε schedule, not uniformly random actions", "man.py",
            "agent.epsilon = 1.0 if self.step < c.learning_starts else linear_schedule(",
            "agent.epsilon = linear_schedule(", TRAINING),

@@ -1,5 +1,6 @@
 """Learning tier: small mazes must be solved within a budget."""
 
+import dataclasses
 import sys
 
 import numpy as np
@@ -97,10 +98,28 @@ def test_deep_man_solves_a_small_2d_maze():
     assert result.final.success_rate >= 0.9, result.final
 
 
+def maze_3d(config: man.Config, obs: str) -> man.Evaluation:
+    """The paper's 3-D maze (20 cells per axis, random start and target), 16k steps, seed 0."""
+    settings = dataclasses.asdict(config)
+    return man.train(lambda: envs.MazeEnv(3, obs=obs), **{**settings, "steps": 16_000, "eval_every": 0}).final
+
+
+def test_the_maze_defaults_solve_a_3d_maze():
+    """``man train maze --dims 3 --steps 16000``: γ 0.5 and the relative observation. Measured,
+    seed 0: 0.99 greedy success."""
+    assert maze_3d(man.Config.maze(), "relative").success_rate >= 0.9
+
+
+def test_the_papers_gamma_and_observation_do_not_solve_it_in_that_budget():
+    """The control: γ 0.99 and (position, target), the general defaults; measured: 0.46."""
+    assert maze_3d(man.Config(), "paper").success_rate <= 0.7
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("agent", ["man", "dqn", "ddqn"])
 def test_deep_agents_solve_the_paper_2d_maze(agent):
-    """The paper's 20 x 20 maze with random start and target, the CLI's defaults."""
+    """The paper's 20 x 20 maze with random start and target, man.Config's general defaults
+    (γ 0.99, the paper's observation)."""
     result = man.train(lambda: envs.MazeEnv(2), agent=agent, steps=20_000, eval_every=0, seed=0)
     assert result.final.success_rate >= 0.9, result.final
 
