@@ -79,7 +79,7 @@ def deep_sparse_maze(target="paper", gamma=0.99, agent="man"):
 
 @pytest.mark.parametrize("target", ["paper", "chain"])
 def test_deep_man_needs_its_bootstrap_on_a_sparse_maze(target):
-    """Measured, seed 0: 1.00 greedy success at γ = 0.99, 0.31 at γ = 0 (seed 1: 1.00, 0.27)."""
+    """Measured, seed 0: 1.00 greedy success at γ = 0.99 (both readings), 0.23 at γ = 0."""
     assert deep_sparse_maze(target).success_rate >= 0.9
 
 
