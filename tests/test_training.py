@@ -98,23 +98,25 @@ def test_epsilon_follows_its_schedule_step_by_step():
 
 class Still(gym.Env):
     """Two sub-actions of 3 that do nothing: the observation never changes, so the greedy
-    action never does either while the net is not updated."""
+    action never does either while the net is not updated. Truncated after 50 steps."""
 
     observation_space = gym.spaces.Box(-1, 1, (2,), np.float32)
     action_space = gym.spaces.MultiDiscrete([3, 3])
 
     def reset(self, *, seed=None, options=None):
+        self.t = 0
         return np.full(2, 0.5, np.float32), {}
 
     def step(self, action):
-        return np.full(2, 0.5, np.float32), 0.0, False, False, {}
+        self.t += 1
+        return np.full(2, 0.5, np.float32), 0.0, False, self.t == 50, {}
 
 
 def test_the_burn_in_is_uniformly_random_and_greedy_after_it_at_epsilon_zero():
     # no update happens (train_every > steps): after the burn-in the greedy action is one action
     config = man.Config(steps=1_000, learning_starts=900, train_every=10_000, eps_start=0.0, eps_end=0.0,
                         eval_every=0, eval_episodes=1, hidden=(8,))
-    trainer = man.Trainer(Still(), config, eval_env=Walk(truncate_at=1))
+    trainer = man.Trainer(Still(), config, eval_env=Still())
     trainer.run()
     joint = trainer.buffer.a[:1_000, 0] * 3 + trainer.buffer.a[:1_000, 1]
     frequency = np.bincount(joint[:900], minlength=9) / 900
