@@ -448,10 +448,10 @@ def check_flat_head(joint_actions, width, memory):
     outputs over ``width`` features cannot be trained in ``memory`` bytes (None: unknown):
     float32 weights and biases, their gradient, Adam's two moments and the target copy make
     five copies."""
-    need, have = 5 * 4 * joint_actions * (width + 1), memory
-    if have is not None and need > have:
+    need = 5 * 4 * joint_actions * (width + 1)
+    if memory is not None and need > memory:
         raise ValueError(f"the flat head would have {joint_actions:,} outputs, {joint_actions * (width + 1):,} "
-                         f"parameters: about {need / 1e9:,.1f} GB to train, more than the {have / 1e9:,.1f} GB "
+                         f"parameters: about {need / 1e9:,.1f} GB to train, more than the {memory / 1e9:,.1f} GB "
                          "of this machine; MAN and branch have a head per sub-action instead")
 
 
