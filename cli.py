@@ -894,6 +894,16 @@ def mean_std(values: list[float]) -> tuple[float, float]:
     return statistics.mean(values), statistics.stdev(values) if len(values) > 1 else 0.0
 
 
+def over_seeds(members: list[RunRecord], metric: str) -> list[tuple[int, int, float, float]]:
+    """``(step, seeds, mean, std)`` of ``metric`` at each evaluation step of a curve's runs."""
+    points = []
+    for step in sorted({row["step"] for m in members for row in m.evals}):
+        values = [row[metric] for m in members for row in m.evals if row["step"] == step and metric in row]
+        if values:
+            points.append((int(step), len(values), *mean_std(values)))
+    return points
+
+
 def format_mean_std(metric: str, values: tuple[float, float]) -> str:
     mean, std = values
     return f"{mean:.0%} ± {std:.0%}" if metric == "success_rate" else f"{mean:.2f} ± {std:.2f}"
@@ -958,10 +968,7 @@ def draw_comparison(run_dirs: list[Path], out: Path):
             for (panel, curve), members in groups.items():
                 if panel != title:
                     continue
-                steps = sorted({row["step"] for m in members for row in m.evals})
-                at = [[row[metric] for m in members for row in m.evals if row["step"] == step and metric in row] for step in steps]
-                points = [(step, *mean_std(v)) for step, v in zip(steps, at) if v]
-                x, mean, std = (list(column) for column in zip(*points))
+                x, _, mean, std = (list(column) for column in zip(*over_seeds(members, metric)))
                 axis.plot(x, mean, color=colours[curve], label=curve)
                 axis.fill_between(x, [m - s for m, s in zip(mean, std)], [m + s for m, s in zip(mean, std)],
                                   color=colours[curve], alpha=0.2, linewidth=0)
@@ -999,10 +1006,10 @@ def draw_comparison(run_dirs: list[Path], out: Path):
         writer = csv.writer(f)
         writer.writerow(["env", "agent", "seeds", "step", *(f"{m}_{s}" for m in metrics for s in ("mean", "std"))])
         for (panel, curve), members in groups.items():
-            for step in sorted({row["step"] for m in members for row in m.evals}):
-                at = [row for m in members for row in m.evals if row["step"] == step]
-                writer.writerow([panel, curve, len(at), int(step),
-                                 *(round(x, 4) for m in metrics for x in mean_std([row.get(m, math.nan) for row in at]))])
+            points = {metric: {step: point for step, *point in over_seeds(members, metric)} for metric in metrics}
+            for step, (seeds, *_) in points["mean_return"].items():
+                writer.writerow([panel, curve, seeds, step, *(round(x, 4) for metric in metrics
+                                                              for x in points[metric].get(step, (0, math.nan, math.nan))[1:])])
     console.print(table)
     total = sum(m.summary["wall_s"] for m in records)
     console.print(f"{len(records)} runs, {total / 60:.1f} core-minutes of training; wrote "
