@@ -112,7 +112,7 @@ def make_env(env_id: str, env_kwargs: dict):
 # env options (options given on the command line win). The maze's tuned defaults are for its
 # shaped reward; the sparse maze, where only bootstrapping carries the reward back, keeps the
 # general defaults (γ 0.99), as does any other gymnasium id.
-ENV_OPTIONS = {"maze": ("dims", "size", "max_steps", "obs", "reward"), "stack": (), "atari": ("game",)}
+ENV_OPTIONS = {"maze": ("dims", "size", "max_steps", "obs", "reward", "max_moving"), "stack": (), "atari": ("game",)}
 ENV_DEFAULTS = {"maze": lambda kwargs: man.Config.maze() if kwargs.get("reward", "distance") == "distance" else man.Config(),
                 "stack": lambda kwargs: man.Config.stack(), "atari": lambda kwargs: man.Config.atari()}
 MAZE_DEFAULTS = man.Config.maze()  # what 'man train --help' shows
@@ -353,6 +353,7 @@ def train(
     max_steps: int = typer.Option(40, min=1, help="Maze episode length (truncation).", rich_help_panel=MAZE),
     obs: Observations = typer.Option("relative", help="Maze observation: 'paper' (position, target), or 'relative', which adds target − position (README: 'Environments'). --preset paper: paper.", rich_help_panel=MAZE),
     reward: Rewards = typer.Option("distance", help="Maze reward: 'distance' (the paper's shaping) or 'sparse' (+100 at the target, −10 off the grid, 0 otherwise).", rich_help_panel=MAZE),
+    max_moving: int = typer.Option(None, min=1, help="Maze: at most this many axes may move in one step; a joint action that moves more is illegal (−10, episode over). Couples the sub-actions (README: 'Environments'). Default: no limit.", rich_help_panel=MAZE),
     game: str = typer.Option("Boxing", help="Atari game: one of Table I's 12, or any ALE game.", rich_help_panel=ATARI),
     agent: Agents = typer.Option(MAZE_DEFAULTS.agent, help="Agent: MAN, or the flat DQN / Double DQN baselines.", rich_help_panel=ALGORITHM),
     target: Targets = typer.Option(MAZE_DEFAULTS.target, help="Reading of the MAN target (README: 'The target').", rich_help_panel=ALGORITHM),
@@ -406,7 +407,7 @@ def train(
         if preset.value == "paper" and "obs" not in given:
             obs = Observations.paper  # the paper's observation goes with the paper's settings
         env_options = {"dims": dims, "size": size, "max_steps": max_steps, "obs": obs.value, "reward": reward.value,
-                       "game": game}
+                       "max_moving": max_moving, "game": game}
         env_id, env_kwargs = env_spec(env, env_options, given & set(env_options))
         settings = dict(agent=agent.value, target=target.value, hidden=parse_hidden(hidden),
                         shared_torso=shared_torso, lr=lr, gamma=gamma, tau=tau,

@@ -32,8 +32,11 @@ class MazeEnv(gym.Env):
       only an input in which "this axis is aligned" is one value (0) instead of a relation
       between two separately scaled inputs.
     - Action: ``MultiDiscrete([3] * dims)``; sub-action k = 0, 1, 2 moves axis k by -1, 0, +1.
+    - ``max_moving=M`` couples the sub-actions: a joint action may move at most M axes, so
+      which axes move must be decided together (None, the paper's maze: no limit).
     - Reward: +100 on reaching the target (terminated, ``info["is_success"] = True``); -10 for
-      a move that would leave the grid (terminated, the position unchanged); otherwise the
+      an illegal move, one that would leave the grid or move more than ``max_moving`` axes
+      (terminated, the position unchanged); otherwise the
       decrease of the Manhattan distance to the target (``reward="distance"``, the paper's).
       This shaping is additive over the axes, so the myopic policy is optimal and γ = 0
       solves the maze. ``reward="sparse"`` gives 0 instead: only bootstrapping carries the
@@ -47,7 +50,8 @@ class MazeEnv(gym.Env):
     REWARDS = ("distance", "sparse")
     OBSERVATIONS = ("paper", "relative")
 
-    def __init__(self, dims=2, size=20, max_steps=40, start=None, target=None, reward="distance", obs="paper"):
+    def __init__(self, dims=2, size=20, max_steps=40, start=None, target=None, reward="distance", obs="paper",
+                 max_moving=None):
         if reward not in self.REWARDS:
             raise ValueError(f"reward must be one of {', '.join(self.REWARDS)}, not {reward!r}")
         if obs not in self.OBSERVATIONS:
@@ -58,6 +62,9 @@ class MazeEnv(gym.Env):
             raise ValueError(f"size must be at least 2, not {size}")
         if int(max_steps) < 1:
             raise ValueError(f"max_steps must be at least 1, not {max_steps}")
+        if max_moving is not None and int(max_moving) < 1:
+            raise ValueError(f"max_moving must be at least 1 (or None: no limit), not {max_moving}")
+        self.max_moving = None if max_moving is None else int(max_moving)
         self.dims, self.size, self.max_steps = int(dims), int(size), int(max_steps)
         self.reward, self.obs = reward, obs
         self.fixed_start, self.fixed_target = self._cell(start, "start"), self._cell(target, "target")
@@ -114,8 +121,10 @@ class MazeEnv(gym.Env):
         self.t += 1
         moved = self.position + action - 1
         success = False
-        if moved.min() < 0 or moved.max() >= self.size:
-            reward, terminated = -10.0, True  # off the grid: stay put, episode over
+        off_grid = moved.min() < 0 or moved.max() >= self.size
+        too_many = self.max_moving is not None and np.count_nonzero(action != 1) > self.max_moving
+        if off_grid or too_many:
+            reward, terminated = -10.0, True  # an illegal move: stay put, episode over
         else:
             before = self.distance()
             self.position = moved

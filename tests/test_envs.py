@@ -71,6 +71,29 @@ def test_sparse_reward_pays_only_the_target_and_the_walls():
         envs.MazeEnv(2, reward="goal")
 
 
+def test_max_moving_refuses_a_joint_action_that_moves_too_many_axes():
+    env = envs.MazeEnv(3, size=5, start=(2, 2, 2), target=(4, 0, 2), max_moving=2)
+    env.reset(seed=0)
+    _, r, terminated, _, info = env.step([UP, DOWN, STAY])  # two axes move: allowed
+    assert (r, terminated, info["is_success"], env.position.tolist()) == (2.0, False, False, [3, 1, 2])
+    _, r, terminated, truncated, info = env.step([UP, DOWN, UP])  # three: illegal, in place
+    assert (r, terminated, truncated, info["is_success"], env.position.tolist()) == (-10.0, True, False, False, [3, 1, 2])
+    env.reset(seed=0)
+    env.position = np.array([3, 1, 2])
+    _, r, terminated, _, info = env.step([UP, DOWN, STAY])  # the target in two moving axes
+    assert (r, terminated, info["is_success"]) == (100.0, True, True)
+    env.reset(seed=0)
+    assert env.step([STAY, STAY, STAY])[1:3] == (0.0, False)
+    free = envs.MazeEnv(3, size=5, start=(2, 2, 2), target=(4, 0, 0))  # no limit: all three move
+    free.reset(seed=0)
+    assert free.step([UP, DOWN, DOWN])[1:3] == (3.0, False)
+    one = envs.MazeEnv(2, size=5, start=(2, 2), target=(4, 4), max_moving=1, reward="sparse")
+    one.reset(seed=0)
+    assert one.step([UP, UP])[1:3] == (-10.0, True)
+    with pytest.raises(ValueError, match="max_moving must be at least 1"):
+        envs.MazeEnv(2, max_moving=0)
+
+
 def test_reaching_the_target():
     env = envs.MazeEnv(3, size=4, start=(1, 1, 1), target=(2, 1, 0))
     env.reset(seed=0)
