@@ -200,10 +200,14 @@ class TabularMAQ:
         self.rng = np.random.default_rng(seed)
         self.tables = [{} for _ in range(self.n)]  # Q^k: (s, a^{1:k-1}) -> values over A^k
 
+    def key(self, state, prefix):
+        """The row of ``Q^{len(prefix)+1}``: the enriched state ``u = (state, *prefix)``."""
+        return state, tuple(prefix)
+
     def q(self, state, prefix=()) -> np.ndarray:
         """Values of ``Q^{len(prefix)+1}(u, ·)`` at ``u = (state, *prefix)``; zeros where unseen."""
         k = len(prefix)
-        values = self.tables[k].get((state, tuple(prefix)))
+        values = self.tables[k].get(self.key(state, prefix))
         return np.zeros(self.nvec[k]) if values is None else values.copy()
 
     def act(self, state, explore=True) -> tuple[int, ...]:
@@ -239,8 +243,29 @@ class TabularMAQ:
         action = tuple(int(a_k) for a_k in action)
         y = self.targets(state, action, reward, next_state, terminated)
         for k in range(self.n):
-            Q_k = self.tables[k].setdefault((state, action[:k]), np.zeros(self.nvec[k]))
+            Q_k = self.tables[k].setdefault(self.key(state, action[:k]), np.zeros(self.nvec[k]))
             Q_k[action[k]] += self.alpha * (y[k] - Q_k[action[k]])
+
+
+class TabularBranch(TabularMAQ):
+    """Independent tables, one per sub-action: the tabular ``branch`` ablation.
+
+    ``Q_k[s]`` holds the values of ``a^k`` at the state alone: the row does not see the earlier
+    sub-actions, so the n greedy choices are made independently. Every table learns towards one
+    target, the mean of the tables' best values at s' (:func:`branch_target`). It is
+    :class:`TabularMAQ` without the enriched state.
+    """
+
+    def __init__(self, sub_actions, alpha=0.1, gamma=0.99, epsilon=0.1, seed=0):
+        super().__init__(sub_actions, alpha, gamma, epsilon, "paper", seed)
+
+    def key(self, state, prefix):
+        return state  # not u^k: the earlier sub-actions are not seen
+
+    def targets(self, state, action, reward, next_state, terminated) -> np.ndarray:
+        r, d = torch.tensor(float(reward), dtype=torch.float64), torch.tensor(float(terminated), dtype=torch.float64)
+        v_next = torch.as_tensor(self.values(next_state, action))  # max_a Q_k(s', a); the prefix only picks k
+        return branch_target(r, d, self.gamma, v_next).numpy()
 
 
 class TabularQ(TabularMAQ):

@@ -20,10 +20,10 @@ import envs
 import man
 
 
-def maze(dims, size, max_steps=None, target=None) -> envs.MazeEnv:
+def maze(dims, size, max_steps=None, target=None, max_moving=None) -> envs.MazeEnv:
     """A maze whose target is fixed (the far corner unless given), so the position is the state."""
     target = target if target is not None else (size - 1,) * dims
-    return envs.MazeEnv(dims, size, max_steps or 2 * size * dims, target=target)
+    return envs.MazeEnv(dims, size, max_steps or 2 * size * dims, target=target, max_moving=max_moving)
 
 
 def state(env) -> tuple[int, ...]:

@@ -83,6 +83,21 @@ def test_tabular_q_is_watkins_q_learning_on_the_joint_action():
     assert agent.act("t", explore=False) == (1, 1)
 
 
+def test_tabular_branch_learns_one_mean_target_per_state_without_the_earlier_sub_actions():
+    agent = man.TabularBranch((2, 3), alpha=0.5, gamma=0.9, epsilon=0.0)
+    agent.tables[0]["t"] = np.array([4.0, 1.0])  # max 4
+    agent.tables[1]["t"] = np.array([0.0, 2.0, -1.0])  # max 2
+    agent.tables[1]["s"] = np.array([1.0, 0.0, 3.0])
+    agent.update("s", (1, 0), 1.0, "t", False)
+    y = 1 + 0.9 * (4 + 2) / 2  # one target for both tables: r + γ mean_k max_a Q_k(s', a) = 3.7
+    assert agent.q("s") == pytest.approx([0.0, 0.5 * y])
+    assert agent.q("s", (1,)) == pytest.approx([1 + 0.5 * (y - 1), 0.0, 3.0])
+    assert agent.q("s", (0,)).tolist() == agent.q("s", (1,)).tolist()  # the row is s alone
+    assert agent.act("s", explore=False) == (1, 2)  # each argmax on its own
+    agent.update("t", (0, 1), -10.0, "s", True)  # terminal: no bootstrap
+    assert agent.q("t") == pytest.approx([4.0 + 0.5 * (-10 - 4.0), 1.0])
+
+
 def test_unknown_target_is_refused():
     with pytest.raises(ValueError, match="unknown target"):
         man.TabularMAQ((2,), target="nope")
