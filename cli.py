@@ -188,6 +188,15 @@ def read_run(run_dir: Path, file: str, prefix: str = "") -> tuple[dict, dict]:
     return record, state
 
 
+def config_settings(params: dict) -> dict:
+    """The ``man.Config`` fields from the options of 'man train': one option per field, of the
+    field's name. A field without its option is a KeyError on every run, never a setting that
+    silently keeps its default."""
+    settings = {f.name: params[f.name] for f in dataclasses.fields(man.Config)}
+    settings = {name: value.value if isinstance(value, enum.Enum) else value for name, value in settings.items()}
+    return {**settings, "hidden": parse_hidden(settings["hidden"])}
+
+
 def recorded_settings(record: dict) -> dict:
     """The ``man.Config`` fields of a run's config.json."""
     settings = {f.name: record[f.name] for f in dataclasses.fields(man.Config) if f.name in record}
@@ -361,6 +370,7 @@ def train(
     hidden: str = typer.Option(",".join(map(str, MAZE_DEFAULTS.hidden)), help="Hidden widths of each Q-network's head, comma-separated.", rich_help_panel=ALGORITHM),
     shared_torso: bool = typer.Option(MAZE_DEFAULTS.shared_torso, "--shared-torso", help="Atari: one CNN torso for all sub-action heads.", rich_help_panel=ALGORITHM),
     lr: float = typer.Option(MAZE_DEFAULTS.lr, help="Adam learning rate.", rich_help_panel=ALGORITHM),
+    adam_eps: float = typer.Option(MAZE_DEFAULTS.adam_eps, help="Adam's ε (atari: 1.5e-4).", rich_help_panel=ALGORITHM),
     gamma: float = typer.Option(MAZE_DEFAULTS.gamma, help="Discount γ.", rich_help_panel=ALGORITHM),
     tau: float = typer.Option(MAZE_DEFAULTS.tau, help="Soft target update τ.", rich_help_panel=ALGORITHM),
     target_update_every: int = typer.Option(MAZE_DEFAULTS.target_update_every, min=0, help="If > 0, hard target copy every that many updates instead of τ.", rich_help_panel=ALGORITHM),
@@ -368,7 +378,9 @@ def train(
     buffer_size: int = typer.Option(MAZE_DEFAULTS.buffer_size, min=1, help="Replay capacity.", rich_help_panel=ALGORITHM),
     learning_starts: int = typer.Option(MAZE_DEFAULTS.learning_starts, min=0, help="The burn-in: steps of uniformly random actions before the first update.", rich_help_panel=ALGORITHM),
     train_every: int = typer.Option(MAZE_DEFAULTS.train_every, min=1, help="Environment steps per gradient update.", rich_help_panel=ALGORITHM),
-    eps_decay_steps: int = typer.Option(MAZE_DEFAULTS.eps_decay_steps, min=0, help="Steps of the linear ε decay 1 → 0.1, from --learning-starts on.", rich_help_panel=ALGORITHM),
+    eps_start: float = typer.Option(MAZE_DEFAULTS.eps_start, min=0.0, max=1.0, help="ε when the burn-in ends and the decay begins.", rich_help_panel=ALGORITHM),
+    eps_end: float = typer.Option(MAZE_DEFAULTS.eps_end, min=0.0, max=1.0, help="ε after the decay.", rich_help_panel=ALGORITHM),
+    eps_decay_steps: int = typer.Option(MAZE_DEFAULTS.eps_decay_steps, min=0, help="Steps of the linear ε decay, from --learning-starts on.", rich_help_panel=ALGORITHM),
     explore: Explorations = typer.Option(MAZE_DEFAULTS.explore, help="ε-greedy per sub-action ('sub', Algorithm 1) or per joint action ('joint').", rich_help_panel=ALGORITHM),
     loss: Losses = typer.Option(MAZE_DEFAULTS.loss, help="TD loss (the paper: mse).", rich_help_panel=ALGORITHM),
     steps: int = typer.Option(MAZE_DEFAULTS.steps, min=1, help="Environment steps.", rich_help_panel=RUN),
@@ -376,6 +388,7 @@ def train(
     eval_every: int = typer.Option(MAZE_DEFAULTS.eval_every, min=0, help="Greedy evaluation every that many steps (0: at the end only).", rich_help_panel=RUN),
     eval_episodes: int = typer.Option(MAZE_DEFAULTS.eval_episodes, min=1, help="Episodes per evaluation.", rich_help_panel=RUN),
     eval_epsilon: float = typer.Option(MAZE_DEFAULTS.eval_epsilon, min=0.0, max=1.0, help="ε of the evaluation episodes (0: greedy).", rich_help_panel=RUN),
+    eval_seed: int = typer.Option(MAZE_DEFAULTS.eval_seed, help="Evaluation episode i resets its env with seed EVAL_SEED + i.", rich_help_panel=RUN),
     device: str = typer.Option(MAZE_DEFAULTS.device, help="auto, cpu or cuda.", rich_help_panel=RUN),
     threads: int = typer.Option(1, min=1, help="torch CPU threads (1 is fastest for these small nets).", rich_help_panel=RUN),
     checkpoint_every: int = typer.Option(10_000, min=0, help="Write checkpoint.pt every that many steps (0: only on Ctrl-C).", rich_help_panel=RUN),
@@ -409,13 +422,7 @@ def train(
         env_options = {"dims": dims, "size": size, "max_steps": max_steps, "obs": obs.value, "reward": reward.value,
                        "max_moving": max_moving, "game": game}
         env_id, env_kwargs = env_spec(env, env_options, given & set(env_options))
-        settings = dict(agent=agent.value, target=target.value, hidden=parse_hidden(hidden),
-                        shared_torso=shared_torso, lr=lr, gamma=gamma, tau=tau,
-                        target_update_every=target_update_every, batch_size=batch_size,
-                        buffer_size=buffer_size, learning_starts=learning_starts, train_every=train_every,
-                        eps_decay_steps=eps_decay_steps, explore=explore.value, loss=loss.value, steps=steps, seed=seed,
-                        eval_every=eval_every, eval_episodes=eval_episodes, eval_epsilon=eval_epsilon,
-                        device=device, checkpoint_every=checkpoint_every)
+        settings = config_settings(ctx.params)
         if preset.value == "paper" and env != "maze":
             fail(f"--preset paper is the maze's; {env!r} trains with its own defaults (README: 'Environments')")
         defaults = dataclasses.asdict(default_config(env, preset.value, env_kwargs))

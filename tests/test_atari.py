@@ -1,6 +1,7 @@
 """Atari (Section V-C): the action map, the preprocessing, life loss, scores, pickling, frame replay."""
 
 import copy
+import dataclasses
 import importlib.util
 import csv
 import io
@@ -294,7 +295,12 @@ def test_a_short_atari_run_through_the_cli_and_its_table_i_row(tmp_path):
                                      "--out", str(out), "--quiet"])
     assert result.exit_code == 0, result.output
     config = json.loads((out / "config.json").read_text())
-    assert config["env_kwargs"] == {"game": "Boxing"} and config["lr"] == 6.25e-5 and config["train_every"] == 4
+    assert config["env_kwargs"] == {"game": "Boxing"}
+    given = {"steps": 300, "learning_starts": 100, "buffer_size": 1000, "eval_episodes": 1, "hidden": [16]}
+    for field in dataclasses.fields(man.Config):  # every other field is Config.atari()'s
+        expected = given.get(field.name, getattr(man.Config.atari(), field.name))
+        assert config[field.name] == expected, field.name
+    assert config["adam_eps"] == 1.5e-4 and config["eval_epsilon"] == 0.05 and config["train_every"] == 4
     summary = json.loads((out / "summary.json").read_text())
     assert summary["mean_normalized_score"] == pytest.approx(normalized_score("Boxing", summary["mean_score"]))
     assert summary["mean_return"] == summary["mean_score"]  # evaluation plays with raw rewards

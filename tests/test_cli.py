@@ -1,6 +1,7 @@
 """The ``man`` command through Typer's CliRunner: run folders, eval, and bad input."""
 
 import csv
+import dataclasses
 import json
 import textwrap
 
@@ -9,6 +10,7 @@ import torch
 from typer.testing import CliRunner
 
 import cli
+import man
 
 runner = CliRunner()
 SHORT = ["--steps", "300", "--learning-starts", "100", "--eval-every", "150", "--eval-episodes", "5",
@@ -30,7 +32,7 @@ def run_dir(tmp_path_factory):
 def test_train_writes_every_file_of_the_run_folder(run_dir):
     assert sorted(p.name for p in run_dir.iterdir()) == sorted(cli.RUN_FILES)
     config = json.loads((run_dir / "config.json").read_text())
-    assert config["env_id"] == "man/Maze-v0" and config["env_kwargs"] == {"dims": 3, "size": 20, "max_steps": 40, "obs": "relative", "reward": "distance"}
+    assert config["env_id"] == "man/Maze-v0" and config["env_kwargs"] == {"dims": 3, "size": 20, "max_steps": 40, "obs": "relative", "reward": "distance", "max_moving": None}
     assert config["hidden"] == [16] and config["steps"] == 300 and config["gamma"] == 0.5
     assert set(config["versions"]) == {"python", "torch", "gymnasium", "man"}
     with open(run_dir / "metrics.csv") as f:
@@ -72,6 +74,27 @@ def test_paper_preset_gives_the_paper_network_and_explicit_options_win(tmp_path)
     man_("train", "maze", "--preset", "paper", "--hidden", "32,32", "--steps", 20, "--eval-episodes", 1,
          "--out", tmp_path / "b", "--quiet")
     assert json.loads((tmp_path / "b" / "config.json").read_text())["hidden"] == [32, 32]
+
+
+PRESETS = {  # what 'man train' is given, and the settings it must run with
+    "maze": (["maze"], man.Config.maze()),
+    "sparse maze": (["maze", "--reward", "sparse"], man.Config()),
+    "paper preset": (["maze", "--preset", "paper"], man.Config.paper()),
+    "any gymnasium id": (["CartPole-v1"], man.Config()),
+}
+
+
+@pytest.mark.parametrize("name", list(PRESETS))
+def test_every_config_field_reaches_the_run_from_its_defaults(name, tmp_path):
+    args, preset = PRESETS[name]
+    result = man_("train", *args, "--steps", 20, "--eval-episodes", 1, "--eps-end", 0.07, "--out", tmp_path / "r", "--quiet")
+    assert result.exit_code == 0, result.output
+    config = json.loads((tmp_path / "r" / "config.json").read_text())
+    given = {"steps": 20, "eval_episodes": 1, "eps_end": 0.07,
+             "checkpoint_every": 10_000}  # the CLI checkpoints unless the preset asks for another period
+    for field in dataclasses.fields(man.Config):
+        expected = given.get(field.name, getattr(preset, field.name))
+        assert config[field.name] == (list(expected) if isinstance(expected, tuple) else expected), field.name
 
 
 def test_module_colon_id_and_any_discrete_env(tmp_path, monkeypatch):
