@@ -796,6 +796,12 @@ def atari_game_names() -> dict[str, str]:
     return {rom_id_to_name(rom): rom for rom in roms.get_all_rom_ids()}
 
 
+# Table I's evaluation episodes (van Hasselt et al. 2016's no-op starts condition, whose human
+# and random scores are 5-minute scores too): at most 5 minutes of emulator time, 18,000 frames
+# at 60 Hz. Training episodes keep ALE v5's cap of 30 minutes (108,000 frames).
+EVAL_EPISODE_FRAMES = 18_000
+
+
 def make_atari(game="Boxing", training=True, noop_max=30, max_episode_frames=108_000, render_mode=None):
     """An Atari game as the paper's agents see it (Section V-C): ``man/Atari-v0``.
 
@@ -811,8 +817,10 @@ def make_atari(game="Boxing", training=True, noop_max=30, max_episode_frames=108
     - ``training=True``: rewards clipped to [-1, 1] and a lost life reported as ``terminated``
       without restarting the game (:class:`LifeLossTerminal`). ``training=False``, the
       evaluation env: raw rewards, one episode per game, all lives.
-    - At the step that ends a game (game over or ``max_episode_frames`` emulator frames, ALE
-      v5's 30 minutes), ``info["episode_metrics"] = {"score": unclipped game score}``, in both.
+    - At the step that ends a game (game over, or ``max_episode_frames`` emulator frames:
+      by default ALE v5's 30 minutes; ``man train atari`` evaluates with
+      :data:`EVAL_EPISODE_FRAMES`, 5 minutes), ``info["episode_metrics"] = {"score": unclipped
+      game score}``, in both.
     - It pickles and deep-copies with its whole state (:class:`EmulatorState`).
 
     ``game``: a Table I game (:data:`ATARI_GAMES`) or any ALE game, named as in

@@ -795,11 +795,6 @@ class FrameReplayBuffer:
         """Where the next transition goes."""
         return self.added % self.capacity
 
-    @property
-    def bytes_per_transition(self):
-        """Bytes held per transition of capacity, all arrays (about one frame, 7,120 for Atari)."""
-        return sum(getattr(self, name).nbytes for name in self.ARRAYS) / self.capacity
-
     def stacks(self, numbers):
         """The frames of frame numbers ``numbers``: (..., k) -> (..., k, H, W)."""
         return self.frames[numbers % len(self.frames)]
@@ -1051,6 +1046,12 @@ def make_buffer(capacity, obs_shape, nvec, masked) -> "ReplayBuffer | FrameRepla
     if masked:
         raise ValueError("action masks are not supported with frame observations")
     return FrameReplayBuffer(capacity, obs_shape, len(nvec))
+
+
+def buffer_bytes(buffer) -> int:
+    """The memory a replay buffer takes once full: the sizes of its arrays. ``np.zeros``
+    allocates lazily, so a buffer just made takes none of it yet."""
+    return sum(array.nbytes for array in vars(buffer).values() if isinstance(array, np.ndarray))
 
 
 def env_action(space, a):

@@ -1,6 +1,6 @@
 """Speed of the Atari agents on this machine: acting alone, and training with the Atari defaults.
 
-    python bench/atari.py [--game Boxing] [--steps 400] [--threads 1]
+    python bench/atari.py [--game Boxing] [--steps 400] [--threads 1] [--device auto]
 
 For MAN with one Nature CNN per sub-action, MAN with one shared torso (``--shared-torso``) and
 DQN (18 outputs on one torso), each on the same game:
@@ -45,10 +45,10 @@ def env_alone(game, steps):
     return steps / (time.perf_counter() - start)
 
 
-def agent_rates(game, agent, shared_torso, steps):
+def agent_rates(game, agent, shared_torso, steps, device):
     """(acting steps/s, training steps/s, ms per update, bytes per transition)."""
     config = man.Config.atari(agent=agent, shared_torso=shared_torso, steps=WARM + steps + 1, learning_starts=WARM,
-                              buffer_size=10_000, eval_every=0, eval_episodes=1, device="cpu")
+                              buffer_size=10_000, eval_every=0, eval_episodes=1, device=device)
     env, eval_env = gym.make("man/Atari-v0", game=game), gym.make("man/Atari-v0", game=game, training=False)
     trainer = man.Trainer(env, config, eval_env)
     trainer.run(stop=lambda: trainer.step >= WARM)  # fills the buffer; stopped, so no evaluation
@@ -70,7 +70,7 @@ def agent_rates(game, agent, shared_torso, steps):
     for _ in range(10):
         trainer.agent.update(batch)
     per_update = (time.perf_counter() - start) / 10
-    return acting, training, per_update * 1e3, trainer.buffer.bytes_per_transition
+    return acting, training, per_update * 1e3, man.buffer_bytes(trainer.buffer) / trainer.buffer.capacity
 
 
 def main():
@@ -78,18 +78,21 @@ def main():
     parser.add_argument("--game", default="Boxing")
     parser.add_argument("--steps", type=int, default=400)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--device", default="auto", help="auto (cuda when available), cpu or cuda")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title=f"Atari {args.game}, {args.threads} thread(s), {args.steps} agent steps per row", title_justify="left")
+    device = man.resolve_device(args.device)
+    table = Table(title=f"Atari {args.game} on {device}, {args.threads} CPU thread(s), {args.steps} agent steps per row",
+                  title_justify="left")
     for column in ("agent", "acting steps/s", "training steps/s", "ms per update"):
         table.add_column(column, justify="right")
     table.add_row("env alone (random actions)", f"{env_alone(args.game, args.steps):.0f}", "", "")
     for label, agent, shared in (("MAN, a CNN per sub-action", "man", False), ("MAN, shared torso", "man", True),
                                  ("DQN", "dqn", False)):
-        acting, training, per_update, per_transition = agent_rates(args.game, agent, shared, args.steps)
+        acting, training, per_update, per_transition = agent_rates(args.game, agent, shared, args.steps, args.device)
         table.add_row(label, f"{acting:.0f}", f"{training:.1f}", f"{per_update:.0f}")
     Console(width=120).print(table)
     capacity = man.Config.atari().buffer_size

@@ -121,8 +121,8 @@ def test_frame_buffer_stores_about_one_frame_per_transition():
     buffer = FrameReplayBuffer(1_000_000)  # 7.1 GB, allocated lazily
     frames = 84 * 84 * (1_000_000 + 4) / 1_000_000
     others = 4 * 8 + 8 + 2 * 8 + 4 + 4  # frame numbers of s, of s' newest, a, r, terminated
-    assert buffer.bytes_per_transition == pytest.approx(frames + others)
-    assert buffer.bytes_per_transition < 1.01 * 84 * 84
+    assert man.buffer_bytes(buffer) / 1_000_000 == pytest.approx(frames + others)  # 7,120 bytes
+    assert man.buffer_bytes(buffer) < 1.01 * 84 * 84 * 1_000_000
     with pytest.raises(ValueError, match="shifted by one frame"):
         buffer.add(np.zeros((4, 84, 84), np.uint8), [0, 0], 0.0, np.ones((4, 84, 84), np.uint8), False)
 
