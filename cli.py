@@ -45,7 +45,7 @@ import envs
 import man
 
 MAZE, ATARI, ALGORITHM, RUN = "Maze (--dims, --size, --max-steps)", "Atari (--game)", "Algorithm", "Run"
-RUN_FILES = ("config.json", "metrics.csv", "eval.csv", "summary.json", "model.pt", "curve.png", "checkpoint.pt")
+RUN_FILES = ("config.json", "metrics.csv", "eval.csv", "summary.json", "model.pt", "best.pt", "curve.png", "checkpoint.pt")
 
 
 class OneLineErrors(TyperGroup):
@@ -83,6 +83,8 @@ Presets = enum.Enum("Presets", {"default": "default", "paper": "paper"}, type=st
 Explorations = enum.Enum("Explorations", {name: name for name in man.EXPLORATIONS}, type=str)
 Observations = enum.Enum("Observations", {name: name for name in envs.MazeEnv.OBSERVATIONS}, type=str)
 Rewards = enum.Enum("Rewards", {name: name for name in envs.MazeEnv.REWARDS}, type=str)
+Policies = enum.Enum("Policies", {"final": "final", "best": "best"}, type=str)
+WEIGHTS = {"final": "model.pt", "best": "best.pt"}  # the weights file of each policy of a run
 
 
 def parse_hidden(text: str) -> tuple[int, ...]:
@@ -116,8 +118,12 @@ ENV_OPTIONS = {"maze": ("dims", "size", "max_steps", "obs", "reward", "max_movin
 ENV_DEFAULTS = {"maze": lambda kwargs: man.Config.maze() if kwargs.get("reward", "distance") == "distance" else man.Config(),
                 "stack": lambda kwargs: man.Config.stack(), "atari": lambda kwargs: man.Config.atari()}
 MAZE_DEFAULTS = man.Config.maze()  # what 'man train --help' shows
-# what the evaluation env adds to the kwargs: Atari evaluates whole games with raw rewards
-EVAL_KWARGS = {"atari": {"training": False}}
+# the envs whose finished runs drop checkpoint.pt unless --keep-checkpoint: Atari's holds the
+# replay memory, about 7 GB
+DROP_CHECKPOINT = ("atari",)
+# what the evaluation env adds to the kwargs: Atari evaluates whole games with raw rewards, of
+# at most 5 minutes of emulator time (Table I's protocol)
+EVAL_KWARGS = {"atari": {"training": False, "max_episode_frames": envs.EVAL_EPISODE_FRAMES}}
 
 
 def default_config(name: str, preset: str, env_kwargs: dict) -> man.Config:
@@ -167,8 +173,21 @@ def save_checkpoint(run_dir: Path, trainer: man.Trainer, monitor: "Monitor"):
     if not all(torch.isfinite(p).all() for p in trainer.agent.q_online.parameters()):
         raise man.Diverged(f"the weights stopped being finite by step {trainer.step}")
     tmp = run_dir / "checkpoint.pt.tmp"
-    torch.save({**trainer.state_dict(), "metrics": monitor.metric_rows, "evals": monitor.eval_rows}, tmp)
+    torch.save({**trainer.state_dict(), "metrics": monitor.metric_rows, "evals": monitor.eval_rows,
+                "best": monitor.best_weights}, tmp)
     os.replace(tmp, run_dir / "checkpoint.pt")
+
+
+def save_weights(weights: dict, path: Path):
+    """An agent's state dict (model.pt, best.pt), by a temporary file renamed: never half written."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(weights, tmp)
+    os.replace(tmp, path)
+
+
+def cpu_copy(state: dict) -> dict:
+    """A copy on the CPU of a (nested) dict of tensors."""
+    return {k: cpu_copy(v) if isinstance(v, dict) else v.detach().to("cpu", copy=True) for k, v in state.items()}
 
 
 def read_run(run_dir: Path, file: str, prefix: str = "") -> tuple[dict, dict]:
@@ -197,6 +216,26 @@ def config_settings(params: dict) -> dict:
     return {**settings, "hidden": parse_hidden(settings["hidden"])}
 
 
+def run_settings(params: dict, given: set[str]) -> tuple[str, dict, dict]:
+    """The env id, env kwargs and ``man.Config`` settings of a new run of 'man train', from
+    its options (``params``: every option's value; ``given``: the names of those typed)."""
+    env, preset = params["env"], params["preset"].value
+    if preset == "paper" and env != "maze":
+        fail(f"--preset paper is the maze's; {env!r} trains with its own defaults (README: 'Environments')")
+    env_options = {name: params[name].value if isinstance(params[name], enum.Enum) else params[name]
+                   for names in ENV_OPTIONS.values() for name in names}
+    if preset == "paper" and "obs" not in given:
+        env_options["obs"] = "paper"  # the paper's observation goes with the paper's settings
+    env_id, env_kwargs = env_spec(env, env_options, given & set(env_options))
+    settings = config_settings(params)
+    defaults = dataclasses.asdict(default_config(env, preset, env_kwargs))
+    # the CLI checkpoints every 10k steps unless told otherwise, or unless the env's defaults
+    # ask for less often (Atari: its replay memory makes a checkpoint gigabytes)
+    settings.update({name: defaults[name] for name in settings
+                     if name not in given and (name != "checkpoint_every" or defaults[name])})
+    return env_id, env_kwargs, settings
+
+
 def recorded_settings(record: dict) -> dict:
     """The ``man.Config`` fields of a run's config.json."""
     settings = {f.name: record[f.name] for f in dataclasses.fields(man.Config) if f.name in record}
@@ -219,7 +258,7 @@ class Monitor:
     ``names``: the env's episode metrics, a column each (blank where an episode has none)."""
 
     def __init__(self, run_dir: Path, trainer: man.Trainer, progress: Progress | None, task,
-                 names: tuple[str, ...] = (), rows=([], [])):
+                 names: tuple[str, ...] = (), rows=([], []), best_weights=None):
         self.run_dir, self.trainer, self.progress, self.task, self.names = run_dir, trainer, progress, task, names
         self.means = tuple(f"mean_{name}" for name in names)
         self.metric_rows, self.eval_rows = [list(r) for r in rows[0]], [list(r) for r in rows[1]]
@@ -232,6 +271,12 @@ class Monitor:
         self.metrics.writerows([["step", "episode", "return", "length", "success", *names], *self.metric_rows])
         self.evals.writerows([["step", "mean_return", "success_rate", "episodes", *self.means], *self.eval_rows])
         self.recent = deque(((e.return_, e.success) for e in self.episodes), maxlen=100)
+        # the best evaluation so far and a copy of its weights, which best.pt holds; a resumed
+        # run takes both from its checkpoint, so best.pt never holds weights of dropped rows
+        self.best = max(self.evaluations, key=lambda e: e.mean_return, default=None)
+        self.best_weights = best_weights
+        if best_weights is not None:
+            save_weights(best_weights, run_dir / "best.pt")
 
     def __call__(self, event):
         if isinstance(event, man.Checkpoint):
@@ -252,6 +297,9 @@ class Monitor:
             self.eval_file.flush()
             self.eval_rows.append(row)
             self.evaluations.append(event)
+            if self.best is None or event.mean_return > self.best.mean_return:
+                self.best, self.best_weights = event, cpu_copy(self.trainer.agent.state_dict())
+                save_weights(self.best_weights, self.run_dir / "best.pt")
         if self.progress is not None:
             self.progress.update(self.task, completed=self.trainer.step)
 
@@ -392,7 +440,8 @@ def train(
     device: str = typer.Option(MAZE_DEFAULTS.device, help="auto, cpu or cuda.", rich_help_panel=RUN),
     threads: int = typer.Option(1, min=1, help="torch CPU threads (1 is fastest for these small nets).", rich_help_panel=RUN),
     checkpoint_every: int = typer.Option(10_000, min=0, help="Write checkpoint.pt every that many steps (0: only on Ctrl-C).", rich_help_panel=RUN),
-    resume: Path = typer.Option(None, help="Continue this run folder from its checkpoint; only --steps (raised) and --quiet may be given beside it.", rich_help_panel=RUN),
+    keep_checkpoint: bool = typer.Option(None, "--keep-checkpoint/--drop-checkpoint", help="Keep checkpoint.pt once the run is done, so that --resume --steps can lengthen it (default: kept, except for atari, whose replay makes it 7 GB).", rich_help_panel=RUN, show_default=False),
+    resume: Path = typer.Option(None, help="Continue this run folder from its checkpoint; only --steps (raised), --quiet and --keep-checkpoint/--drop-checkpoint may be given beside it.", rich_help_panel=RUN),
     out: Path = typer.Option(None, help="Run folder (default: runs/ENV-AGENT-TIME).", rich_help_panel=RUN),
     force: bool = typer.Option(False, "--force", help="Overwrite the run in --out.", rich_help_panel=RUN),
     quiet: bool = typer.Option(False, "--quiet", help="Print only the summary.", rich_help_panel=RUN),
@@ -405,31 +454,23 @@ def train(
     given = {name for name in ctx.params if ctx.get_parameter_source(name).name != "DEFAULT"}
     if resume is not None:
         record, state = load_checkpoint(resume)
-        changed = sorted(given - {"resume", "steps", "quiet"})
+        changed = sorted(given - {"resume", "steps", "quiet", "keep_checkpoint"})
         if changed:
             fail(f"{'ENV' if changed[0] == 'env' else '--' + changed[0].replace('_', '-')} would change the "
-                 "resumed run: beside --resume only --steps (raised) and --quiet may be given")
+                 "resumed run: beside --resume only --steps (raised), --quiet and --keep-checkpoint/--drop-checkpoint may be given")
         if steps < record["steps"] and "steps" in given:
             fail(f"--steps {steps} is below the run's {record['steps']}: a resumed run can only be lengthened")
         env, env_id, env_kwargs, threads = record["env"], record["env_id"], record["env_kwargs"], record["threads"]
+        if "keep_checkpoint" not in given:
+            keep_checkpoint = record.get("keep_checkpoint")
         settings = recorded_settings(record)
         settings["steps"] = steps if "steps" in given else record["steps"]
     else:
         if env is None:
             fail("give an ENV to train on, or --resume RUN_DIR")
-        if preset.value == "paper" and "obs" not in given:
-            obs = Observations.paper  # the paper's observation goes with the paper's settings
-        env_options = {"dims": dims, "size": size, "max_steps": max_steps, "obs": obs.value, "reward": reward.value,
-                       "max_moving": max_moving, "game": game}
-        env_id, env_kwargs = env_spec(env, env_options, given & set(env_options))
-        settings = config_settings(ctx.params)
-        if preset.value == "paper" and env != "maze":
-            fail(f"--preset paper is the maze's; {env!r} trains with its own defaults (README: 'Environments')")
-        defaults = dataclasses.asdict(default_config(env, preset.value, env_kwargs))
-        # the CLI checkpoints every 10k steps unless told otherwise, or unless the env's defaults
-        # ask for less often (Atari: its replay memory makes a checkpoint gigabytes)
-        settings.update({name: defaults[name] for name in settings
-                         if name not in given and (name != "checkpoint_every" or defaults[name])})
+        env_id, env_kwargs, settings = run_settings(ctx.params, given)
+    if keep_checkpoint is None:
+        keep_checkpoint = env not in DROP_CHECKPOINT
     torch.set_num_threads(threads)
     eval_kwargs = eval_env_kwargs(env, env_kwargs)
     train_env, eval_env = make_env(env_id, env_kwargs), make_env(env_id, eval_kwargs)
@@ -453,7 +494,7 @@ def train(
         for name in RUN_FILES:  # --force: nothing of the old run may survive beside the new one
             (run_dir / name).unlink(missing_ok=True)
     record = {"env": env, "env_id": env_id, "env_kwargs": env_kwargs, "eval_env_kwargs": eval_kwargs, "preset": preset.value if resume is None else record["preset"],
-              "threads": threads, **dataclasses.asdict(config), "versions": versions()}
+              "threads": threads, "keep_checkpoint": keep_checkpoint, **dataclasses.asdict(config), "versions": versions()}
     (run_dir / "config.json").write_text(json.dumps(record, indent=2) + "\n")
 
     title = f"{config.agent.upper()} on {env}" + (f" {env_kwargs['dims']}-D" if "dims" in env_kwargs else "") + (
@@ -463,7 +504,8 @@ def train(
         TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), SpeedColumn(),
         TimeRemainingColumn(), console=console)
     task = progress.add_task(title, total=config.steps, completed=trainer.step) if progress else None
-    monitor = Monitor(run_dir, trainer, progress, task, names, (state["metrics"], state["evals"]) if resume else ([], []))
+    monitor = Monitor(run_dir, trainer, progress, task, names, (state["metrics"], state["evals"]) if resume else ([], []),
+                      state.get("best") if resume else None)
     live = Live(Group(progress, monitor), console=console) if progress else contextlib.nullcontext()
     interrupted = []
     previous_handler = signal.signal(signal.SIGINT, lambda signum, frame: interrupted.append(signum))
@@ -485,11 +527,15 @@ def train(
         signal.signal(signal.SIGINT, previous_handler)
         monitor.close()
     wall_s = time.perf_counter() - start
-    save_checkpoint(run_dir, trainer, monitor)  # so that --resume --steps can go on from the end
+    if keep_checkpoint:
+        save_checkpoint(run_dir, trainer, monitor)  # so that --resume --steps can go on from the end
+    else:
+        (run_dir / "checkpoint.pt").unlink(missing_ok=True)
 
-    torch.save(trainer.agent.state_dict(), run_dir / "model.pt")
+    save_weights(trainer.agent.state_dict(), run_dir / "model.pt")
     summary = {"success_rate": final.success_rate, "mean_return": final.mean_return,
                "eval_episodes": final.episodes, "steps": trainer.step, "episodes": trainer.episode,
+               "best_step": monitor.best.step, "best_mean_return": monitor.best.mean_return,
                "wall_s": round(wall_s, 2), "steps_per_s": round((trainer.step - start_step) / wall_s, 1),
                "device": str(trainer.agent.device), **final.metrics}
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -508,30 +554,36 @@ def train(
 # ---------------------------------------------------------------------------------------------
 
 
-@app.command("eval")
-def eval_run(
-    run_dir: Path = typer.Argument(..., help="A run folder written by 'man train'."),
-    episodes: int = typer.Option(None, min=1, help="Episodes (default: the run's --eval-episodes)."),
-    seed: int = typer.Option(None, help="Seed of episode 0 (default: the run's evaluation seed, which repeats its final evaluation)."),
-    device: str = typer.Option("cpu", help="cpu, cuda or auto."),
-    save_images: bool = typer.Option(False, "--save-images", help="Write the last frame of each episode to RUN_DIR/images/ (envs that render rgb_array)."),
-):
-    """Rebuild a run's env and agent, load its weights and play evaluation episodes."""
-    record, state = read_run(run_dir, "model.pt")
-    settings = {**recorded_settings(record), "device": device}
-    eval_kwargs = eval_env_kwargs(record["env"], record["env_kwargs"])
-    env = make_env(record["env_id"], eval_kwargs)
-    if save_images:
-        if "rgb_array" not in env.metadata.get("render_modes", ()):
-            fail(f"--save-images: {record['env']} does not render images")
-        env = make_env(record["env_id"], {**eval_kwargs, "render_mode": "rgb_array"})
+def load_agent(run_dir: Path, weights: str, env, device: str) -> tuple[man.Config, man.Agent]:
+    """A run's settings and its agent for ``env``, with the weights of ``run_dir / weights``."""
+    record, state = read_run(run_dir, weights)
     try:
-        config = man.Config(**settings)
+        config = man.Config(**{**recorded_settings(record), "device": device})
         config.validate()
         agent = man.make_agent(env, config)
         agent.load_state_dict(state)
     except (ValueError, KeyError, RuntimeError) as error:
         fail(f"the run in {run_dir} does not fit this version of man: {error}")
+    return config, agent
+
+
+@app.command("eval")
+def eval_run(
+    run_dir: Path = typer.Argument(..., help="A run folder written by 'man train'."),
+    episodes: int = typer.Option(None, min=1, help="Episodes (default: the run's --eval-episodes)."),
+    seed: int = typer.Option(None, help="Seed of episode 0 (default: the run's evaluation seed, which repeats its final evaluation)."),
+    policy: Policies = typer.Option("final", help="The weights: 'final' (model.pt) or 'best' (best.pt, those of the run's best evaluation)."),
+    device: str = typer.Option("cpu", help="cpu, cuda or auto."),
+    save_images: bool = typer.Option(False, "--save-images", help="Write the last frame of each episode to RUN_DIR/images/ (envs that render rgb_array)."),
+):
+    """Rebuild a run's env and agent, load its weights and play evaluation episodes."""
+    record = read_run(run_dir, WEIGHTS[policy.value])[0]
+    env = make_env(record["env_id"], eval_env_kwargs(record["env"], record["env_kwargs"]))
+    if save_images:
+        if "rgb_array" not in env.metadata.get("render_modes", ()):
+            fail(f"--save-images: {record['env']} does not render images")
+        env = make_env(record["env_id"], {**eval_env_kwargs(record["env"], record["env_kwargs"]), "render_mode": "rgb_array"})
+    config, agent = load_agent(run_dir, WEIGHTS[policy.value], env, device)
     images = run_dir / "images"
     if save_images:
         images.mkdir(exist_ok=True)
@@ -545,7 +597,7 @@ def eval_run(
     evaluation = man.evaluate(agent, env, episodes, config.eval_seed if seed is None else seed,
                               config.eval_epsilon, episode_end=save_image if save_images else None)
     how = "greedy evaluation" if config.eval_epsilon == 0 else "evaluation"
-    console.print(summary_table(f"{config.agent.upper()} on {record['env']}: {how}", {
+    console.print(summary_table(f"{config.agent.upper()} on {record['env']}: {how} of {WEIGHTS[policy.value]}", {
         "run folder": str(run_dir), **evaluation_rows(evaluation, config.eval_epsilon),
         **({"images": f"{episodes} PNG in {images}"} if save_images else {}),
     }))
@@ -556,26 +608,69 @@ def eval_run(
 # ---------------------------------------------------------------------------------------------
 
 PAPER_STEPS = 10_000_000  # agent steps of the paper's MAN runs (Table I's note)
+# Table I's evaluation, after van Hasselt et al. 2016's no-op starts condition: up to 30 no-op
+# frames at the start of each episode and episodes of at most 5 minutes (the evaluation env,
+# EVAL_KWARGS), ε = 0.05, 100 episodes. REPORT_SEED: episode i resets with seed REPORT_SEED + i,
+# episodes that no evaluation during training played (those start at Config.eval_seed).
+TABLE_I_EPISODES, TABLE_I_EPSILON, REPORT_SEED = 100, 0.05, 2_000_000
+
+
+def table_i_score(run_dir: Path, record: dict, policy: str, episodes: int, device: str, progress: Progress) -> float:
+    """The run's mean human-normalised score with the weights of ``policy`` over ``episodes``
+    fresh episodes of Table I's evaluation. Kept in ``RUN_DIR/report-POLICY.json`` with the
+    protocol and the weights file it scored, and reused while both are the same."""
+    weights = run_dir / WEIGHTS[policy]
+    if not weights.is_file():
+        fail(f"{run_dir} has no {WEIGHTS[policy]} (a run from before best.pt was kept: use --policy final)")
+    protocol = {"episodes": episodes, "epsilon": TABLE_I_EPSILON, "seed": REPORT_SEED,
+                "eval_env_kwargs": eval_env_kwargs(record["env"], record["env_kwargs"]),
+                "weights": WEIGHTS[policy], "weights_mtime_ns": weights.stat().st_mtime_ns}
+    cache = run_dir / f"report-{policy}.json"
+    if cache.is_file():
+        kept = json.loads(cache.read_text())
+        if kept.get("protocol") == protocol:
+            return kept["mean_normalized_score"]
+    env = make_env(record["env_id"], protocol["eval_env_kwargs"])
+    _, agent = load_agent(run_dir, WEIGHTS[policy], env, device)
+    task = progress.add_task(f"{run_dir.name}: {WEIGHTS[policy]}", total=episodes)
+    evaluation = man.evaluate(agent, env, episodes, REPORT_SEED, TABLE_I_EPSILON,
+                              episode_end=lambda i, env: progress.advance(task))
+    score = evaluation.metrics["mean_normalized_score"]
+    cache.write_text(json.dumps({"protocol": protocol, "mean_normalized_score": score,
+                                 "mean_score": evaluation.metrics["mean_score"]}, indent=2) + "\n")
+    return score
 
 
 @app.command()
 def report(
     run_dirs: list[Path] = typer.Argument(..., help="Run folders of 'man train atari'."),
+    policy: Policies = typer.Option("best", help="The weights scored: 'best' (best.pt, the run's best evaluation during training, as van Hasselt et al. report) or 'final' (model.pt)."),
+    episodes: int = typer.Option(TABLE_I_EPISODES, min=1, help="Fresh evaluation episodes per run (Table I: 100)."),
+    device: str = typer.Option("auto", help="auto, cpu or cuda."),
     csv_out: Path = typer.Option(None, "--csv", help="Also write the table as CSV."),
 ):
-    """Table I: our human-normalised Atari scores beside the paper's DQN, DDQN and MAN."""
-    ours: dict[tuple[str, str], list[tuple[float, int]]] = {}  # (game, agent) -> (score, steps) per run
+    """Table I: our human-normalised Atari scores beside the paper's DQN, DDQN and MAN.
+
+    Each run is scored afresh under Table I's evaluation (README: 'Atari'); runs that differ in
+    a setting other than the game and the seed get columns of their own.
+    """
+    records = []
     for run_dir in run_dirs:
         if not (run_dir / "config.json").is_file() or not (run_dir / "summary.json").is_file():
             fail(f"{run_dir} is not a finished run folder (no config.json or summary.json)")
         record = json.loads((run_dir / "config.json").read_text())
-        summary = json.loads((run_dir / "summary.json").read_text())
-        game = record.get("env_kwargs", {}).get("game")
-        if record.get("env") != "atari" or game not in envs.ATARI_SCORES:
+        if record.get("env") != "atari" or record.get("env_kwargs", {}).get("game") not in envs.ATARI_SCORES:
             fail(f"{run_dir} is not a run of one of Table I's games ('man train atari --game NAME')")
-        agent = record["agent"].upper() + (" shared torso" if record.get("shared_torso") else "")
-        ours.setdefault((game, agent), []).append((summary["mean_normalized_score"], summary["steps"]))
-    agents = sorted({agent for _, agent in ours})
+        records.append(RunRecord(run_dir, record, json.loads((run_dir / "summary.json").read_text()), []))
+    varying = [name for name in varying_settings(records) if name not in ("env_kwargs", "steps")]
+    ours: dict[tuple[str, str], list[tuple[float, int]]] = {}  # (game, column) -> (score, steps) per run
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                  console=console, transient=True) as progress:
+        for run in records:
+            label = curve_label(run.config, varying) + (" shared torso" if run.config.get("shared_torso") and "shared_torso" not in varying else "")
+            score = table_i_score(run.run_dir, run.config, policy.value, episodes, device, progress)
+            ours.setdefault((run.config["env_kwargs"]["game"], label), []).append((score, run.summary["steps"]))
+    agents = list(dict.fromkeys(label for _, label in sorted(ours, key=lambda key: key[1])))
     games = [game for game in envs.ATARI_SCORES if any(g == game for g, _ in ours)]
     columns = [f"paper {name.upper()}" for name in ("dqn", "ddqn", "man")] + [f"ours {agent}" for agent in agents]
     cells = {game: [envs.PAPER_TABLE_I[game][name] for name in ("dqn", "ddqn", "man")] for game in games}
@@ -585,7 +680,9 @@ def report(
             runs = ours.get((game, agent), [])
             cells[game].append(100 * sum(s for s, _ in runs) / len(runs) if runs else math.nan)
             steps[game, agent] = sorted({n for _, n in runs})
-    table = Table(title="Table I: human-normalised score, % (no-op starts; paper: DQN/DDQN 50M, MAN 10M agent steps)",
+    weights = "the best evaluation's weights (best.pt)" if policy.value == "best" else "the final weights (model.pt)"
+    table = Table(title=f"Table I: human-normalised score, %. Ours: {weights}, {episodes} fresh episodes each, "
+                        f"no-op starts, ε {TABLE_I_EPSILON}, at most 5 minutes (paper: DQN/DDQN 50M frames, MAN 10M agent steps)",
                   title_justify="left")
     table.add_column("game", style="bold")
     for column in columns:
@@ -659,16 +756,52 @@ class Job(NamedTuple):
     cost: float  # a rough guess, for the order: the larger mazes first, MAN and branch before the flat agents
 
 
-def train_params(args: list[str]) -> dict:
-    """The options that ``args`` give to 'man train', parsed by its own parser (so a bad option
-    is the same usage error as there), as {name: value} of those typed."""
+def train_context(args: list[str]) -> tuple[dict, set[str]]:
+    """Every option's value that ``args`` give to 'man train', and the names of those typed,
+    parsed by its own parser: a bad option is the same usage error as there."""
     command = typer.main.get_command(app).commands["train"]
     try:
         ctx = command.make_context("train", list(args))
     except ClickException as error:
         fail(f"{error.format_message()} (in the options of the runs)")
-    return {name: value.value if isinstance(value, enum.Enum) else value for name, value in ctx.params.items()
-            if ctx.get_parameter_source(name).name != "DEFAULT"}
+    return ctx.params, {name for name in ctx.params if ctx.get_parameter_source(name).name != "DEFAULT"}
+
+
+def train_params(args: list[str]) -> dict:
+    """{name: value} of the 'man train' options that ``args`` type."""
+    params, given = train_context(args)
+    return {name: value.value if isinstance(value, enum.Enum) else value for name, value in params.items() if name in given}
+
+
+def gigabytes(n: float) -> str:
+    return f"{n / 1e9:,.1f} GB" if n >= 1e9 else f"{n / 1e6:,.0f} MB"
+
+
+def check_replay_memory(jobs: list[Job], workers: int):
+    """Refuse, before any run starts, a comparison whose runs at once would hold more replay
+    memory, once their buffers are full, than the machine has (the largest runs counted)."""
+    memory = man.memory_bytes("cpu")
+    if memory is None or not jobs:
+        return
+    per_spec, needs = {}, []
+    for job in jobs:
+        params, given = train_context(job.args)
+        env_id, env_kwargs, settings = run_settings(params, given)
+        spec = (env_id, json.dumps(env_kwargs, sort_keys=True), settings["buffer_size"])
+        if spec not in per_spec:
+            env = make_env(env_id, env_kwargs)
+            obs_shape, nvec = man.env_spaces(env)
+            masked = man.env_mask(env.reset(seed=0)[1]) is not None
+            env.close()
+            per_spec[spec] = man.buffer_bytes(man.make_buffer(settings["buffer_size"], obs_shape, nvec, masked))
+        needs.append(per_spec[spec])
+    largest = sorted(needs, reverse=True)
+    at_once = min(workers, len(jobs))
+    if sum(largest[:at_once]) > memory:
+        fits = max(k for k in range(at_once + 1) if sum(largest[:k]) <= memory)
+        fail(f"{at_once} runs at once would hold up to {gigabytes(sum(largest[:at_once]))} of replay memory "
+             f"({gigabytes(largest[0])} the largest run), more than the {gigabytes(memory)} of this machine: "
+             + (f"--jobs {fits} fits" if fits else "one run alone does not fit; lower --buffer-size"))
 
 
 def recorded_value(record: dict, name: str):
@@ -690,6 +823,19 @@ def finished_run(job: Job) -> bool:
             fail(f"{job.run_dir} holds a finished run with {name} = {recorded_value(record, name)!r}, not {value!r}; "
                  "choose another --out, or --force to run it again")
     return True
+
+
+def resumed(job: Job) -> Job:
+    """The job as it goes on: an unfinished run of these settings with a checkpoint resumes
+    from it (the same command continues an interrupted comparison); any other starts afresh."""
+    checkpoint, config = job.run_dir / "checkpoint.pt", job.run_dir / "config.json"
+    if not checkpoint.is_file() or not config.is_file():
+        return job
+    record = json.loads(config.read_text())
+    if any(recorded_value(record, name) != value for name, value in train_params(job.args).items()
+           if name not in ("env", "out", "force", "quiet")):
+        return job
+    return job._replace(args=["--resume", str(job.run_dir), "--quiet"])
 
 
 def run_step(run_dir: Path) -> int:
@@ -752,7 +898,7 @@ def run_jobs(jobs: list[Job], workers: int, quiet: bool) -> list[Job]:
         for process, *_ in active.values():
             process.wait()
         typer.echo(f"interrupted; {len(active) + len(pending)} runs unfinished. The same command goes on "
-                   "(finished runs are kept, unfinished ones start over)", err=True)
+                   "(finished runs are kept, unfinished ones resume from their checkpoints)", err=True)
         raise typer.Exit(130)
     return failed
 
@@ -820,10 +966,13 @@ def compare(
         run_steps = params.get("steps") or default_config(env, params.get("preset", "default"), {
             "reward": params.get("reward", "distance")}).steps
         jobs_all.append(Job(name, out / name, args, run_steps, cost=(d or 1) * (1.5 if a in ("man", "branch") else 1)))
-    to_run = jobs_all if force else [job for job in jobs_all if not finished_run(job)]
-    reused = len(jobs_all) - len(to_run)
+    unfinished = jobs_all if force else [job for job in jobs_all if not finished_run(job)]
+    check_replay_memory(unfinished, jobs)
+    to_run = unfinished if force else [resumed(job) for job in unfinished]
+    reused, resuming = len(jobs_all) - len(to_run), sum(job.args[0] == "--resume" for job in to_run)
     console.print(f"[bold]man compare {env}[/]: {len(jobs_all)} runs in {out}"
                   + (f" ({reused} finished before, reused)" if reused else "")
+                  + (f" ({resuming} resumed from their checkpoints)" if resuming else "")
                   + (f", {min(jobs, len(to_run))} at a time" if to_run else ""))
     failed = run_jobs(to_run, jobs, quiet) if to_run else []
     finished = [job.run_dir for job in jobs_all if job not in failed]

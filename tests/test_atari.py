@@ -304,21 +304,51 @@ def test_a_short_atari_run_through_the_cli_and_its_table_i_row(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["mean_normalized_score"] == pytest.approx(normalized_score("Boxing", summary["mean_score"]))
     assert summary["mean_return"] == summary["mean_score"]  # evaluation plays with raw rewards
-    assert config["eval_env_kwargs"] == {"game": "Boxing", "training": False}
+    assert config["eval_env_kwargs"] == {"game": "Boxing", "training": False, "max_episode_frames": 18_000}
     header = (out / "eval.csv").read_text().splitlines()[0].split(",")
     assert header[-2:] == ["mean_score", "mean_normalized_score"]
+    assert (out / "best.pt").is_file() and summary["best_step"] == 300  # one evaluation: the final one
+    assert not (out / "checkpoint.pt").exists()  # dropped at the end: it holds the replay memory
     csv_out = tmp_path / "table.csv"
-    result = runner.invoke(cli.app, ["report", str(out), "--csv", str(csv_out)])
+    result = runner.invoke(cli.app, ["report", str(out), "--policy", "final", "--episodes", "2", "--csv", str(csv_out)])
     assert result.exit_code == 0, result.output
+    assert "the final weights (model.pt), 2 fresh episodes each" in " ".join(result.output.split())
     rows = list(csv.reader(csv_out.open()))
     assert rows[0] == ["game", "paper DQN", "paper DDQN", "paper MAN", "ours MAN", "our_agent_steps"]
     assert rows[1][:4] == ["Boxing", "1707.86", "1942.86", "2239.29"]
-    assert float(rows[1][4]) == pytest.approx(100 * summary["mean_normalized_score"])
+    kept = json.loads((out / "report-final.json").read_text())  # Table I's protocol, as scored
+    assert kept["protocol"]["episodes"] == 2 and kept["protocol"]["epsilon"] == 0.05
+    assert kept["protocol"]["eval_env_kwargs"]["max_episode_frames"] == 18_000
+    assert float(rows[1][4]) == pytest.approx(100 * normalized_score("Boxing", kept["mean_score"]))
     assert rows[1][5] == "MAN: 300 (short run)"
+    other = tmp_path / "boxing-lr"  # a setting of its own gets a column of its own
+    result = runner.invoke(cli.app, ["train", "atari", "--game", "Boxing", "--steps", "200", "--learning-starts", "100",
+                                     "--buffer-size", "1000", "--eval-episodes", "1", "--hidden", "16", "--lr", "1e-3",
+                                     "--out", str(other), "--quiet"])
+    assert result.exit_code == 0, result.output
+    result = runner.invoke(cli.app, ["report", str(out), str(other), "--episodes", "1", "--csv", str(csv_out)])
+    assert result.exit_code == 0, result.output
+    assert list(csv.reader(csv_out.open()))[0][4:6] == ["ours MAN lr 0.001", "ours MAN lr 6.25e-05"]
     maze = tmp_path / "maze"
     assert runner.invoke(cli.app, ["train", "maze", "--steps", "50", "--eval-episodes", "1", "--out", str(maze), "--quiet"]).exit_code == 0
     result = runner.invoke(cli.app, ["report", str(maze)])
     assert result.exit_code == 2 and "not a run of one of Table I's games" in result.output
+
+
+@needs_ale
+def test_evaluation_episodes_end_after_five_minutes_of_emulator_time():
+    """Table I's protocol: 18,000 frames at most. Tennis never ends if the player never serves."""
+    import cli
+
+    env = cli.make_env("man/Atari-v0", cli.eval_env_kwargs("atari", {"game": "Tennis"}))
+    env.reset(seed=0)
+    for step in range(1, 5_000):
+        _, _, terminated, truncated, info = env.step([0, 0])
+        if terminated or truncated:
+            break
+    assert (terminated, truncated) == (False, True)
+    assert 18_000 - 30 <= 4 * step <= 18_000  # 4 frames per agent step, after up to 30 no-ops
+    assert "score" in info["episode_metrics"]
 
 
 @needs_ale

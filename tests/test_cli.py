@@ -59,6 +59,21 @@ def test_eval_repeats_the_final_evaluation(run_dir):
     assert "of 7 episodes" in man_("eval", run_dir, "--episodes", 7).output
 
 
+def test_best_pt_holds_the_weights_of_the_best_evaluation(tmp_path):
+    out = tmp_path / "r"
+    args = ["--steps", 600, "--eval-every", 200, "--learning-starts", 100, "--eval-episodes", 5]
+    assert man_("train", "maze", *args, "--out", out, "--quiet").exit_code == 0
+    with open(out / "eval.csv") as f:
+        returns = {int(row["step"]): float(row["mean_return"]) for row in csv.DictReader(f)}
+    best_step = max(returns, key=returns.get)
+    assert best_step != 600  # this seed's best evaluation is not the last one (20.8 at 200, 6.2 at 600)
+    summary = json.loads((out / "summary.json").read_text())
+    assert (summary["best_step"], summary["best_mean_return"]) == (best_step, returns[best_step])
+    best = man_("eval", out, "--policy", "best")
+    assert best.exit_code == 0 and f"{returns[best_step]:.2f}" in best.output and "best.pt" in best.output
+    assert f"{returns[600]:.2f}" in man_("eval", out).output
+
+
 def test_live_display_and_summary_table(tmp_path):
     result = man_("train", "maze", "--out", tmp_path / "r", "--agent", "dqn", *SHORT[:-1])
     assert result.exit_code == 0, result.output
@@ -319,6 +334,18 @@ def test_compare_refuses_bad_options(tmp_path, args, message):
     result = man_("compare", *args, "--out", tmp_path / "c")
     assert result.exit_code == 2 and message in result.output, result.output
     assert not (tmp_path / "c").exists()
+
+
+def test_compare_refuses_runs_whose_replay_memory_does_not_fit(tmp_path, monkeypatch):
+    # a full buffer of the 2-D maze: s and s' of 6 float32, a of 2 int64, r and D of 1 float32
+    # each: 72 bytes a transition, 72 MB for a million
+    monkeypatch.setattr(man, "memory_bytes", lambda device="cpu": 100_000_000)
+    args = ["compare", "maze", "--agents", "man,dqn", "--seeds", 1, "--buffer-size", 1_000_000, "--out", tmp_path / "c"]
+    result = man_(*args, "--jobs", 2)
+    assert result.exit_code == 2 and not (tmp_path / "c").exists()
+    assert "2 runs at once would hold up to 144 MB of replay memory (72 MB the largest run), more than the 100 MB" in result.output
+    assert "--jobs 1 fits" in result.output
+    assert "one run alone does not fit" in man_(*args[:-2], "--buffer-size", 2_000_000, "--out", tmp_path / "c").output
 
 
 def test_compare_sweep_runs_every_combination(tmp_path):

@@ -115,6 +115,27 @@ def test_the_papers_gamma_and_observation_do_not_solve_it_in_that_budget():
     assert maze_3d(man.Config(), "paper").success_rate <= 0.7
 
 
+def coupled(agent, max_moving):
+    """A 2-D maze of 5 x 5 cells, in which at most ``max_moving`` axes move per step (None: the
+    paper's maze); MAN with the chain reading, or branch; 6k steps, seed 0."""
+    return man.train(lambda: envs.MazeEnv(2, size=5, max_steps=20, obs="relative", max_moving=max_moving),
+                     agent=agent, target="chain", steps=6_000, eval_every=0, gamma=0.5, hidden=(64, 64), lr=1e-3,
+                     learning_starts=500, eps_decay_steps=3_000, seed=0).final.success_rate
+
+
+def test_man_coordinates_coupled_sub_actions_that_independent_heads_cannot():
+    """One axis per step: both heads of branch want to move, and together they move too many.
+    Measured: MAN 1.00, branch 0.09 (MAN's paper reading: 0.35)."""
+    assert coupled("man", 1) >= 0.9
+    assert coupled("branch", 1) <= 0.4
+
+
+def test_on_the_uncoupled_maze_independent_heads_do_as_well():
+    """The control: the same maze with no limit. Measured: MAN 0.95, branch 1.00."""
+    man_success, branch_success = coupled("man", None), coupled("branch", None)
+    assert min(man_success, branch_success) >= 0.85 and abs(man_success - branch_success) <= 0.1
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("agent", ["man", "dqn", "ddqn"])
 def test_deep_agents_solve_the_paper_2d_maze(agent):

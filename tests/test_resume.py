@@ -22,11 +22,15 @@ def man_(*args):
     return runner.invoke(cli.app, [str(a) for a in args])
 
 
+def same_weights(a, b):
+    wa, wb = (torch.load(path, weights_only=True) for path in (a, b))
+    return all(torch.equal(wa[part][k], wb[part][k]) for part in wa for k in wa[part])
+
+
 def same_run(a, b):
-    """The same metrics.csv, bit for bit, and the same final weights."""
+    """The same metrics.csv, bit for bit, and the same final and best weights."""
     assert (a / "metrics.csv").read_bytes() == (b / "metrics.csv").read_bytes()
-    wa, wb = (torch.load(d / "model.pt", weights_only=True) for d in (a, b))
-    assert all(torch.equal(wa[part][k], wb[part][k]) for part in wa for k in wa[part])
+    assert same_weights(a / "model.pt", b / "model.pt") and same_weights(a / "best.pt", b / "best.pt")
 
 
 @pytest.fixture(scope="module")
@@ -67,15 +71,35 @@ def test_interrupted_and_resumed_equals_uninterrupted(how, reference, tmp_path):
     same_run(reference, out)
 
 
+def test_an_interrupted_comparison_resumes_its_runs_from_their_checkpoints(reference, tmp_path):
+    run = tmp_path / "c" / "maze-3d-man-s0"  # the folder 'man compare' gives this run
+    process = start(run)
+    process.send_signal(signal.SIGKILL)
+    process.communicate(timeout=60)
+    result = man_("compare", "maze", "--agents", "man", "--seeds", 1, "--steps", 6000, *RUN, "--out", tmp_path / "c")
+    assert result.exit_code == 0, result.output
+    assert "(1 resumed from their checkpoints)" in " ".join(result.output.split())
+    same_run(reference, run)
+
+
+def test_a_finished_run_drops_its_checkpoint_when_asked(tmp_path):
+    out = tmp_path / "r"
+    assert man_("train", "maze", "--steps", 300, *RUN, "--drop-checkpoint", "--out", out).exit_code == 0
+    assert (out / "summary.json").is_file() and not (out / "checkpoint.pt").exists()
+    result = man_("train", "--resume", out, "--steps", 600)
+    assert result.exit_code == 2 and "has no checkpoint.pt" in result.output
+
+
 def test_resume_lengthens_a_finished_run_and_refuses_other_options(reference, tmp_path):
     short = tmp_path / "short"
-    assert man_("train", "maze", "--steps", 3000, *RUN, "--out", short).exit_code == 0
+    assert man_("train", "maze", "--steps", 5000, *RUN, "--out", short).exit_code == 0  # its best: step 4000
     for args, words in [(["--lr", "0.1"], "--lr would change"), (["maze"], "ENV would change"),
                         (["--steps", "100"], "only be lengthened")]:
         result = man_("train", "--resume", short, *args)
         assert result.exit_code == 2 and words in result.stderr, result.stderr
+    (short / "best.pt").write_bytes((reference / "model.pt").read_bytes())  # best.pt of rows the checkpoint does not hold
     assert man_("train", "--resume", short, "--steps", 6000).exit_code == 0
-    assert (short / "metrics.csv").read_bytes() == (reference / "metrics.csv").read_bytes()
+    same_run(reference, short)  # best.pt comes back from the checkpoint
 
 
 def test_a_crash_while_writing_keeps_the_previous_checkpoint(reference, tmp_path, monkeypatch):
