@@ -777,9 +777,14 @@ def gigabytes(n: float) -> str:
     return f"{n / 1e9:,.1f} GB" if n >= 1e9 else f"{n / 1e6:,.0f} MB"
 
 
+# the memory of a run beside its replay buffer: torch, the env and the networks (an Atari run
+# on the CPU measured 0.5 GB at its peak; a CUDA context takes more of the host's memory)
+RUN_MEMORY = 2_000_000_000
+
+
 def check_replay_memory(jobs: list[Job], workers: int):
-    """Refuse, before any run starts, a comparison whose runs at once would hold more replay
-    memory, once their buffers are full, than the machine has (the largest runs counted)."""
+    """Refuse, before any run starts, a comparison whose runs at once would need more memory,
+    once their replay buffers are full, than the machine has (the largest runs counted)."""
     memory = man.memory_bytes("cpu")
     if memory is None or not jobs:
         return
@@ -795,12 +800,13 @@ def check_replay_memory(jobs: list[Job], workers: int):
             env.close()
             per_spec[spec] = man.buffer_bytes(man.make_buffer(settings["buffer_size"], obs_shape, nvec, masked))
         needs.append(per_spec[spec])
-    largest = sorted(needs, reverse=True)
+    largest = [replay + RUN_MEMORY for replay in sorted(needs, reverse=True)]
     at_once = min(workers, len(jobs))
     if sum(largest[:at_once]) > memory:
         fits = max(k for k in range(at_once + 1) if sum(largest[:k]) <= memory)
-        fail(f"{at_once} runs at once would hold up to {gigabytes(sum(largest[:at_once]))} of replay memory "
-             f"({gigabytes(largest[0])} the largest run), more than the {gigabytes(memory)} of this machine: "
+        fail(f"{at_once} runs at once would need up to {gigabytes(sum(largest[:at_once]))} ({gigabytes(max(needs))} "
+             f"of replay memory the largest run, and {gigabytes(RUN_MEMORY)} a run beside it), more than the "
+             f"{gigabytes(memory)} of this machine: "
              + (f"--jobs {fits} fits" if fits else "one run alone does not fit; lower --buffer-size"))
 
 

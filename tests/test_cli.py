@@ -339,13 +339,15 @@ def test_compare_refuses_bad_options(tmp_path, args, message):
 def test_compare_refuses_runs_whose_replay_memory_does_not_fit(tmp_path, monkeypatch):
     # a full buffer of the 2-D maze: s and s' of 6 float32, a of 2 int64, r and D of 1 float32
     # each: 72 bytes a transition, 72 MB for a million
-    monkeypatch.setattr(man, "memory_bytes", lambda device="cpu": 100_000_000)
+    monkeypatch.setattr(man, "memory_bytes", lambda device="cpu": 4_100_000_000)
     args = ["compare", "maze", "--agents", "man,dqn", "--seeds", 1, "--buffer-size", 1_000_000, "--out", tmp_path / "c"]
     result = man_(*args, "--jobs", 2)
     assert result.exit_code == 2 and not (tmp_path / "c").exists()
-    assert "2 runs at once would hold up to 144 MB of replay memory (72 MB the largest run), more than the 100 MB" in result.output
-    assert "--jobs 1 fits" in result.output
-    assert "one run alone does not fit" in man_(*args[:-2], "--buffer-size", 2_000_000, "--out", tmp_path / "c").output
+    message = " ".join(result.output.split())
+    assert "2 runs at once would need up to 4.1 GB (72 MB of replay memory the largest run, and 2.0 GB a run beside it)" in message
+    assert "more than the 4.1 GB of this machine: --jobs 1 fits" in message  # 2 x 2.072 GB > 4.1 GB
+    monkeypatch.setattr(man, "memory_bytes", lambda device="cpu": 2_050_000_000)
+    assert "one run alone does not fit" in man_(*args, "--out", tmp_path / "c").output
 
 
 def test_compare_sweep_runs_every_combination(tmp_path):
