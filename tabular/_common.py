@@ -129,6 +129,34 @@ def command_line(doc: str, run):
     run(out=args.out, seed=args.seed, quick=args.quick)
 
 
+def learning_curves(rows, panel_key, value, value_label, scale, title):
+    """A figure of two columns of panels against updates, a row of panels per value of
+    ``rows[i][panel_key]`` and a curve per agent: ``value`` (left, on the axis scale ``scale``)
+    and the greedy success (right)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = list(dict.fromkeys(r[panel_key] for r in rows))
+    fig, axes = plt.subplots(len(panels), 2, figsize=(11, 3.5 * len(panels)), sharex=True, squeeze=False)
+    for i, panel in enumerate(panels):
+        for name in dict.fromkeys(r["agent"] for r in rows if r["updates"] > 0):
+            mine = [r for r in rows if r[panel_key] == panel and r["agent"] == name]
+            x = [r["updates"] for r in mine]
+            axes[i, 0].plot(x, [r[value] for r in mine], label=name)
+            axes[i, 1].plot(x, [r["greedy_success"] for r in mine], label=name)
+        axes[i, 0].set(yscale=scale, ylabel=f"{panel}\n{value_label}")
+        axes[i, 1].set(ylabel="greedy success", ylim=(-0.02, 1.02))
+    for ax in axes[-1]:
+        ax.set_xlabel("updates")
+        ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
+    axes[0, 1].legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
 def save(out: Path, name: str, rows: list[dict], figure):
     """Write ``out/name.csv`` (rows) and ``out/name.png`` (the figure)."""
     out.mkdir(parents=True, exist_ok=True)

@@ -19,13 +19,10 @@ error stays at tens of reward units, larger under uniform behaviour than under �
 with a constant α the greedy policy keeps changing.
 """
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 
-from _common import agents, command_line, episode, greedy_success, max_error, maze, random_transitions, save, show, value_iteration
+from _common import (agents, command_line, episode, greedy_success, learning_curves, max_error, maze, random_transitions,
+                     save, show, value_iteration)
 
 NAME = "convergence"
 
@@ -58,20 +55,7 @@ def run(out, seed=0, quick=False):
 
 
 def plot(rows, title, out):
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
-    for i, behaviour in enumerate(("uniform", "ε-greedy")):
-        for name in dict.fromkeys(r["agent"] for r in rows):
-            mine = [r for r in rows if r["behaviour"] == behaviour and r["agent"] == name]
-            x = [r["updates"] for r in mine]
-            axes[i, 0].plot(x, [r["max_error"] for r in mine], label=name)
-            axes[i, 1].plot(x, [r["greedy_success"] for r in mine], label=name)
-        axes[i, 0].set(yscale="log", ylabel=f"{behaviour}\nmax |V¹(s) − V*(s)|")
-        axes[i, 1].set(ylabel="greedy success", ylim=(-0.02, 1.02))
-    for ax in axes[1]:
-        ax.set_xlabel("updates")
-    axes[0, 0].legend()
-    fig.suptitle(f"Convergence to Q*: {title}")
-    fig.tight_layout()
+    fig = learning_curves(rows, "behaviour", "max_error", "max |V¹(s) − V*(s)|", "log", f"Convergence to Q*: {title}")
     save(out, NAME, rows, fig)
 
 

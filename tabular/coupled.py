@@ -23,14 +23,10 @@ tables that see the earlier sub-actions (and flat Q-learning) solve it.
 
 import itertools
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 
 import man
-from _common import agents, command_line, episode, maze, save, show, state, states, value_iteration
+from _common import agents, command_line, episode, learning_curves, maze, save, show, state, states, value_iteration
 
 NAME = "coupled"
 COUPLINGS = {"uncoupled": None, "one axis per step": 1}  # the maze's max_moving
@@ -104,20 +100,8 @@ def run(out, seed=0, quick=False):
 
 
 def plot(rows, title, out):
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
-    for i, coupling in enumerate(COUPLINGS):
-        for name in dict.fromkeys(r["agent"] for r in rows if r["agent"] != "exact DP"):
-            mine = [r for r in rows if r["maze"] == coupling and r["agent"] == name]
-            x = [r["updates"] for r in mine]
-            axes[i, 0].plot(x, [r["shortfall"] for r in mine], label=name)
-            axes[i, 1].plot(x, [r["greedy_success"] for r in mine], label=name)
-        axes[i, 0].set(yscale="symlog", ylabel=f"{coupling}\nmean V*(s) − V^greedy(s)")
-        axes[i, 1].set(ylabel="greedy success", ylim=(-0.02, 1.02))
-    for ax in axes[1]:
-        ax.set_xlabel("updates")
-    axes[0, 1].legend()
-    fig.suptitle(f"Coupled sub-actions: {title}")
-    fig.tight_layout()
+    fig = learning_curves([r for r in rows if r["agent"] != "exact DP"], "maze", "shortfall", "mean V*(s) − V^greedy(s)",
+                          "symlog", f"Coupled sub-actions: {title}")
     save(out, NAME, rows, fig)
 
 
