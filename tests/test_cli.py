@@ -96,12 +96,15 @@ PRESETS = {  # what 'man train' is given, and the settings it must run with
     "sparse maze": (["maze", "--reward", "sparse"], man.Config()),
     "paper preset": (["maze", "--preset", "paper"], man.Config.paper()),
     "any gymnasium id": (["CartPole-v1"], man.Config()),
+    "stack": (["stack"], man.Config.stack()),  # atari: tests/test_atari.py
 }
 
 
 @pytest.mark.parametrize("name", list(PRESETS))
 def test_every_config_field_reaches_the_run_from_its_defaults(name, tmp_path):
     args, preset = PRESETS[name]
+    if name == "stack":
+        pytest.importorskip("pybullet")
     result = man_("train", *args, "--steps", 20, "--eval-episodes", 1, "--eps-end", 0.07, "--out", tmp_path / "r", "--quiet")
     assert result.exit_code == 0, result.output
     config = json.loads((tmp_path / "r" / "config.json").read_text())
