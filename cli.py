@@ -198,13 +198,16 @@ def read_run(run_dir: Path, file: str, prefix: str = "") -> tuple[dict, dict]:
     for name in ("config.json", file):
         if not (run_dir / name).is_file():
             fail(f"{prefix}{run_dir} has no {name}")
-    try:
-        record = json.loads((run_dir / "config.json").read_text())
-        state = torch.load(run_dir / file, map_location="cpu", weights_only=True)
-    except Exception as error:  # truncated or corrupt: the same fix for the user
-        reason = (str(error).splitlines() or [""])[0]
-        fail(f"{prefix}{run_dir / file} cannot be read, it is damaged ({type(error).__name__}: {reason})")
-    return record, state
+
+    def load(name, read):
+        try:
+            return read(run_dir / name)
+        except Exception as error:  # truncated or corrupt: the same fix for the user
+            reason = (str(error).splitlines() or [""])[0]
+            fail(f"{prefix}{run_dir / name} cannot be read, it is damaged ({type(error).__name__}: {reason})")
+
+    record = load("config.json", lambda path: json.loads(path.read_text()))
+    return record, load(file, lambda path: torch.load(path, map_location="cpu", weights_only=True))
 
 
 def config_settings(params: dict) -> dict:
@@ -465,6 +468,10 @@ def train(
             keep_checkpoint = record.get("keep_checkpoint")
         settings = recorded_settings(record)
         settings["steps"] = steps if "steps" in given else record["steps"]
+        if (resume / "summary.json").is_file() and state["step"] >= settings["steps"]:
+            typer.echo(f"{resume} is a finished run of {state['step']:,} steps: nothing to continue, nothing changed "
+                       "(--steps N, larger, lengthens it)")
+            return
     else:
         if env is None:
             fail("give an ENV to train on, or --resume RUN_DIR")
@@ -521,7 +528,9 @@ def train(
             typer.echo(f"interrupted at step {trainer.step:,}; checkpoint written. Resume with: man train --resume {run_dir}", err=True)
             raise typer.Exit(130)
     except man.Diverged as error:
-        typer.echo(f"man train: error: {error}; training stopped, the last good checkpoint is kept in {run_dir}", err=True)
+        kept = (f"the last good checkpoint is kept in {run_dir}" if (run_dir / "checkpoint.pt").is_file()
+                else "no checkpoint had been written yet")
+        typer.echo(f"man train: error: {error}; training stopped, {kept}", err=True)
         raise typer.Exit(1)
     finally:
         signal.signal(signal.SIGINT, previous_handler)
@@ -577,6 +586,7 @@ def eval_run(
     save_images: bool = typer.Option(False, "--save-images", help="Write the last frame of each episode to RUN_DIR/images/ (envs that render rgb_array)."),
 ):
     """Rebuild a run's env and agent, load its weights and play evaluation episodes."""
+    torch.set_num_threads(1)  # the fastest for these small nets, as in 'man train'
     record = read_run(run_dir, WEIGHTS[policy.value])[0]
     env = make_env(record["env_id"], eval_env_kwargs(record["env"], record["env_kwargs"]))
     if save_images:
@@ -654,6 +664,7 @@ def report(
     Each run is scored afresh under Table I's evaluation (README: 'Atari'); runs that differ in
     a setting other than the game and the seed get columns of their own.
     """
+    torch.set_num_threads(1)
     records = []
     for run_dir in run_dirs:
         if not (run_dir / "config.json").is_file() or not (run_dir / "summary.json").is_file():
@@ -935,7 +946,7 @@ def compare(
     extra = list(ctx.args)
     owned = [arg for arg in extra if arg.startswith("--") and arg[2:].split("=")[0].replace("-", "_") in COMPARE_OWNS]
     if owned:
-        fail(f"{owned[0]} is not a 'man train' option here: compare sets it for each run (see 'man compare --help')")
+        fail(f"{owned[0]} is not a 'man train' option here: compare sets it for each run")
     agent_list = comma_list(agents, str, "--agents")
     for name in agent_list:
         if name not in man.AGENTS:

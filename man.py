@@ -979,6 +979,9 @@ class Config:
         for name in ("learning_starts", "eps_decay_steps", "eval_every", "target_update_every", "checkpoint_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be at least 0, not {getattr(self, name)}")
+        for name, value in vars(self).items():
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ValueError(f"{name} must be a finite number, not {value}")
         if not self.hidden or min(self.hidden) < 1:
             raise ValueError(f"hidden must be one or more positive widths, not {self.hidden}")
         if not self.lr > 0:

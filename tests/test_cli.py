@@ -50,6 +50,12 @@ def test_train_writes_every_file_of_the_run_folder(run_dir):
     assert set(state) == {"online", "target"}
 
 
+def test_eval_plays_on_one_torch_thread(run_dir):
+    torch.set_num_threads(2)  # 100 maze episodes took 64-89 s on the default threads, 4-7 s on one
+    assert man_("eval", run_dir, "--episodes", 1).exit_code == 0
+    assert torch.get_num_threads() == 1
+
+
 def test_eval_repeats_the_final_evaluation(run_dir):
     result = man_("eval", run_dir)
     assert result.exit_code == 0, result.output
@@ -167,6 +173,9 @@ BAD_TRAIN = {
     "reward unknown": ["maze", "--reward", "goal"],
     "explore unknown": ["maze", "--explore", "none"],
     "flat head too large": ["maze", "--dims", "18", "--agent", "dqn"],
+    "lr infinite": ["maze", "--lr", "inf"],
+    "adam eps nan": ["maze", "--adam-eps", "nan"],
+    "max moving 0": ["maze", "--max-moving", "0"],
 }
 
 
@@ -336,6 +345,7 @@ def test_compare_reuses_finished_runs_and_plot_redraws(comparison):
 def test_compare_refuses_bad_options(tmp_path, args, message):
     result = man_("compare", *args, "--out", tmp_path / "c")
     assert result.exit_code == 2 and message in result.output, result.output
+    assert result.output.count("--help") <= 1  # one hint, not two
     assert not (tmp_path / "c").exists()
 
 

@@ -97,6 +97,10 @@ def test_resume_lengthens_a_finished_run_and_refuses_other_options(reference, tm
                         (["--steps", "100"], "only be lengthened")]:
         result = man_("train", "--resume", short, *args)
         assert result.exit_code == 2 and words in result.stderr, result.stderr
+    before = {p.name: p.read_bytes() for p in short.iterdir()}
+    result = man_("train", "--resume", short)  # finished, and no --steps beyond it: left alone
+    assert result.exit_code == 0 and "nothing to continue" in result.output
+    assert {p.name: p.read_bytes() for p in short.iterdir()} == before
     (short / "best.pt").write_bytes((reference / "model.pt").read_bytes())  # best.pt of rows the checkpoint does not hold
     assert man_("train", "--resume", short, "--steps", 6000).exit_code == 0
     same_run(reference, short)  # best.pt comes back from the checkpoint
@@ -131,7 +135,14 @@ def test_divergence_stops_with_the_step_and_keeps_the_last_good_checkpoint(tmp_p
     assert all(torch.isfinite(w).all() for w in state["agent"]["online"].values())
 
 
-BAD_RESUME = ["missing folder", "no checkpoint", "truncated", "corrupt", "other format", "other env"]
+def test_divergence_before_any_checkpoint_says_none_was_kept(tmp_path):
+    result = man_("train", "maze", "--steps", 3000, "--lr", "1e30", "--learning-starts", "50",
+                  "--checkpoint-every", "0", "--hidden", "16", "--quiet", "--out", tmp_path / "run")
+    assert result.exit_code == 1 and "no checkpoint had been written yet" in result.stderr, result.stderr
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+BAD_RESUME = ["missing folder", "no checkpoint", "truncated", "corrupt", "other format", "other env", "config not json"]
 
 
 @pytest.mark.parametrize("problem", BAD_RESUME)
@@ -154,8 +165,13 @@ def test_bad_resume_is_one_line_exit_2_and_touches_nothing(problem, reference, t
         assert man_("train", "CartPole-v1", "--steps", 60, "--checkpoint-every", 50, "--hidden", 8,
                     "--eval-episodes", 1, "--quiet", "--out", other).exit_code == 0
         (out / "checkpoint.pt").write_bytes((other / "checkpoint.pt").read_bytes())
+    elif problem == "config not json":
+        (out / "checkpoint.pt").write_bytes(checkpoint)
+        (out / "config.json").write_text("{")
     before = {p.name: p.read_bytes() for p in out.iterdir()} if out.exists() else None
     result = man_("train", "--resume", out)
     assert result.exit_code == 2, result.output
+    if problem == "config not json":
+        assert "config.json cannot be read, it is damaged" in result.stderr  # the damaged file, named
     assert "Traceback" not in result.output and len(result.stderr.strip().splitlines()) == 1, result.stderr
     assert ({p.name: p.read_bytes() for p in out.iterdir()} if out.exists() else None) == before
