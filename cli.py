@@ -291,6 +291,7 @@ class Monitor:
             row = [event.step, event.episode, event.return_, event.length, int(event.success),
                    *(event.metrics.get(name, "") for name in self.names)]
             self.metrics.writerow(row)
+            self.metrics_file.flush()  # readable as it grows (man compare's bars, tail -f)
             self.metric_rows.append(row)
             self.episodes.append(event)
             self.recent.append((event.return_, event.success))
@@ -306,7 +307,9 @@ class Monitor:
         if self.progress is not None:
             self.progress.update(self.task, completed=self.trainer.step)
 
-    def __rich__(self):  # the line under the progress bar in the live display
+    def __rich__(self):  # the line under the progress bar in the live display, at every refresh
+        if self.progress is not None:  # the bar follows the steps, not only the episodes' ends
+            self.progress.update(self.task, completed=self.trainer.step)
         return Text(self.stats(), style="dim")
 
     def stats(self) -> str:

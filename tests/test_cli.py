@@ -80,6 +80,22 @@ def test_best_pt_holds_the_weights_of_the_best_evaluation(tmp_path):
     assert f"{returns[600]:.2f}" in man_("eval", out).output
 
 
+def test_the_progress_bar_follows_the_steps_between_episodes(tmp_path):
+    from rich.progress import Progress
+
+    import envs
+
+    trainer = man.Trainer(envs.MazeEnv(2), man.Config(hidden=(8,)))
+    progress = Progress()
+    task = progress.add_task("run", total=1000)
+    monitor = cli.Monitor(tmp_path, trainer, progress, task)
+    trainer.run(monitor, stop=lambda: trainer.step >= 7)  # mid-episode: no episode has ended
+    assert not monitor.episodes
+    monitor.__rich__()  # what the live display calls at each refresh
+    assert progress.tasks[0].completed == 7
+    monitor.close()
+
+
 def test_live_display_and_summary_table(tmp_path):
     result = man_("train", "maze", "--out", tmp_path / "r", "--agent", "dqn", *SHORT[:-1])
     assert result.exit_code == 0, result.output

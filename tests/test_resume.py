@@ -142,6 +142,24 @@ def test_divergence_before_any_checkpoint_says_none_was_kept(tmp_path):
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
 
 
+def test_metrics_csv_grows_row_by_row_before_any_checkpoint(tmp_path):
+    out = tmp_path / "run"
+    process = subprocess.Popen([sys.executable, "-m", "cli", "train", "maze", "--steps", "100000", "--checkpoint-every", "0",
+                                "--eval-every", "0", "--hidden", "16", "--quiet", "--out", str(out)],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline, metrics = time.time() + 60, out / "metrics.csv"
+    try:
+        while not (metrics.exists() and metrics.read_text().count("\n") >= 3):
+            assert process.poll() is None and time.time() < deadline
+            time.sleep(0.01)
+        seen = metrics.stat().st_size
+    finally:
+        process.kill()
+        process.communicate()
+    assert seen < 4096  # flushed per row, not when an 8 KB buffer fills
+    assert not (out / "checkpoint.pt").exists()
+
+
 BAD_RESUME = ["missing folder", "no checkpoint", "truncated", "corrupt", "other format", "other env", "config not json"]
 
 
