@@ -207,6 +207,9 @@ def read_run(run_dir: Path, file: str, prefix: str = "") -> tuple[dict, dict]:
             fail(f"{prefix}{run_dir / name} cannot be read, it is damaged ({type(error).__name__}: {reason})")
 
     record = load("config.json", lambda path: json.loads(path.read_text()))
+    missing = [key for key in ("env", "env_id", "env_kwargs") if not isinstance(record, dict) or key not in record]
+    if missing:
+        fail(f"{prefix}{run_dir / 'config.json'} is not the config.json of a 'man train' run (no {missing[0]!r})")
     return record, load(file, lambda path: torch.load(path, map_location="cpu", weights_only=True))
 
 
@@ -500,7 +503,10 @@ def train(
         run_dir = resume
     else:
         run_dir = run_folder(out, env, config.agent, force)
-        run_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            run_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            fail(f"--out {run_dir}: cannot make the run folder ({error.strerror})")
         for name in RUN_FILES:  # --force: nothing of the old run may survive beside the new one
             (run_dir / name).unlink(missing_ok=True)
     record = {"env": env, "env_id": env_id, "env_kwargs": env_kwargs, "eval_env_kwargs": eval_kwargs, "preset": preset.value if resume is None else record["preset"],

@@ -1015,6 +1015,9 @@ def linear_schedule(step, start, end, duration):
     return start + (end - start) * min(step / duration, 1.0)
 
 
+MIN_FRAME = 36  # the smallest height and width that the Nature CNN's three convolutions take
+
+
 def env_spaces(env) -> tuple[tuple[int, ...], tuple[int, ...]]:
     """``(obs_shape, nvec)`` of an env that MAN can run: a flat Box observation or a (C, H, W)
     uint8 stack of frames, and a MultiDiscrete (or Discrete, one sub-action) action space.
@@ -1030,6 +1033,9 @@ def env_spaces(env) -> tuple[tuple[int, ...], tuple[int, ...]]:
     frames = isinstance(obs, gym.spaces.Box) and len(obs.shape) == 3 and obs.dtype == np.uint8
     if not isinstance(obs, gym.spaces.Box) or not (len(obs.shape) == 1 or frames):
         raise ValueError(f"the observation space must be a flat Box or (C, H, W) uint8 frames, not {obs}")
+    if frames and min(obs.shape[1:]) < MIN_FRAME:
+        raise ValueError(f"frames of shape {obs.shape} are too small for the Nature CNN, which needs (C, H, W) with H "
+                         f"and W at least {MIN_FRAME} (channels-last (H, W, C) frames? man train atari preprocesses them)")
     return tuple(int(d) for d in obs.shape), nvec
 
 

@@ -238,7 +238,12 @@ def test_force_replaces_the_run(tmp_path):
     assert result.exit_code == 0 and json.loads((out / "config.json").read_text())["seed"] == 1
 
 
-@pytest.mark.parametrize("problem", ["missing folder", "no model", "corrupt model"])
+def test_an_out_folder_that_cannot_be_made_is_one_line_and_exit_2():
+    result = man_("train", "maze", "--out", "/proc/no-such-run", "--steps", 10, "--quiet")
+    assert result.exit_code == 2 and "cannot make the run folder" in result.stderr, result.output
+
+
+@pytest.mark.parametrize("problem", ["missing folder", "no model", "corrupt model", "empty config", "config without env_id"])
 def test_bad_eval_input_is_one_line_and_exit_2(problem, run_dir, tmp_path):
     target = tmp_path / "copy"
     if problem != "missing folder":
@@ -246,6 +251,10 @@ def test_bad_eval_input_is_one_line_and_exit_2(problem, run_dir, tmp_path):
         (target / "config.json").write_bytes((run_dir / "config.json").read_bytes())
     if problem == "corrupt model":
         (target / "model.pt").write_bytes((run_dir / "model.pt").read_bytes()[:100])
+    if problem in ("empty config", "config without env_id"):
+        (target / "model.pt").write_bytes((run_dir / "model.pt").read_bytes())
+        record = {} if problem == "empty config" else {k: v for k, v in json.loads((run_dir / "config.json").read_text()).items() if k != "env_id"}
+        (target / "config.json").write_text(json.dumps(record))
     result = man_("eval", target)
     assert result.exit_code == 2, result.output
     assert "Traceback" not in result.output and len(result.stderr.strip().splitlines()) == 1
