@@ -344,6 +344,8 @@ MUTANTS = [
            '        if self.obs == "relative":\n            cells', '        if False:\n            cells', ENVS),
     mutant("maze-goal-reward", "reaching the target pays 10, not 100", "envs.py",
            "reward = 100.0 if success else shaping", "reward = 10.0 if success else shaping", ENVS),
+    mutant("frames-too-small-accepted", "frames the Nature CNN cannot take reach it", "man.py",
+           "if frames and min(obs.shape[1:]) < MIN_FRAME:", "if False:", TRAINING),
     mutant("config-accepts-non-finite", "Config.validate lets inf and nan through", "man.py",
            "if isinstance(value, float) and not math.isfinite(value):", "if False:", "tests/test_cli.py"),
     mutant("buffer-bytes-elements", "a buffer's memory counts elements, not bytes", "man.py",
