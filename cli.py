@@ -174,7 +174,7 @@ def save_checkpoint(run_dir: Path, trainer: man.Trainer, monitor: "Monitor"):
         raise man.Diverged(f"the weights stopped being finite by step {trainer.step}")
     tmp = run_dir / "checkpoint.pt.tmp"
     torch.save({**trainer.state_dict(), "metrics": monitor.metric_rows, "evals": monitor.eval_rows,
-                "best": monitor.best_weights}, tmp)
+                "best": monitor.best_weights, "wall_s": monitor.wall_s()}, tmp)
     os.replace(tmp, run_dir / "checkpoint.pt")
 
 
@@ -264,7 +264,7 @@ class Monitor:
     ``names``: the env's episode metrics, a column each (blank where an episode has none)."""
 
     def __init__(self, run_dir: Path, trainer: man.Trainer, progress: Progress | None, task,
-                 names: tuple[str, ...] = (), rows=([], []), best_weights=None):
+                 names: tuple[str, ...] = (), rows=([], []), best_weights=None, wall_before=0.0):
         self.run_dir, self.trainer, self.progress, self.task, self.names = run_dir, trainer, progress, task, names
         self.means = tuple(f"mean_{name}" for name in names)
         self.metric_rows, self.eval_rows = [list(r) for r in rows[0]], [list(r) for r in rows[1]]
@@ -281,6 +281,7 @@ class Monitor:
         # run takes both from its checkpoint, so best.pt never holds weights of dropped rows
         self.best = max(self.evaluations, key=lambda e: e.mean_return, default=None)
         self.best_weights = best_weights
+        self.wall_before, self.started = wall_before, time.perf_counter()  # the run's wall time before this part
         if best_weights is not None:
             save_weights(best_weights, run_dir / "best.pt")
 
@@ -332,6 +333,10 @@ class Monitor:
             else:
                 line += f" · greedy {last.success_rate:.0%} / {last.mean_return:.1f}"
         return line
+
+    def wall_s(self) -> float:
+        """The run's wall time so far, over all its parts (a resumed run's included)."""
+        return self.wall_before + time.perf_counter() - self.started
 
     def close(self):
         self.metrics_file.close()
@@ -521,30 +526,32 @@ def train(
         TimeRemainingColumn(), console=console)
     task = progress.add_task(title, total=config.steps, completed=trainer.step) if progress else None
     monitor = Monitor(run_dir, trainer, progress, task, names, (state["metrics"], state["evals"]) if resume else ([], []),
-                      state.get("best") if resume else None)
+                      state.get("best") if resume else None, state.get("wall_s", 0.0) if resume else 0.0)
     live = Live(Group(progress, monitor), console=console) if progress else contextlib.nullcontext()
-    interrupted = []
-    previous_handler = signal.signal(signal.SIGINT, lambda signum, frame: interrupted.append(signum))
+    interrupted = []  # Ctrl-C, or SIGTERM (kill, Slurm, container shutdowns): the same way out
+    previous_handlers = {signum: signal.signal(signum, lambda signum, frame: interrupted.append(signum))
+                         for signum in (signal.SIGINT, signal.SIGTERM)}
     start, start_step = time.perf_counter(), trainer.step
     try:
         with live:
             final = trainer.run(monitor, stop=lambda: bool(interrupted))
         if progress and not console.is_terminal:
             console.print()  # a live display that is not a terminal ends without a newline
-        if final is None:  # Ctrl-C: the current step is done, save it
+        if final is None:  # Ctrl-C or SIGTERM: the current step is done, save it
             monitor.close()
             save_checkpoint(run_dir, trainer, monitor)
             typer.echo(f"interrupted at step {trainer.step:,}; checkpoint written. Resume with: man train --resume {run_dir}", err=True)
-            raise typer.Exit(130)
+            raise typer.Exit(128 + interrupted[0])
     except man.Diverged as error:
         kept = (f"the last good checkpoint is kept in {run_dir}" if (run_dir / "checkpoint.pt").is_file()
                 else "no checkpoint had been written yet")
         typer.echo(f"man train: error: {error}; training stopped, {kept}", err=True)
         raise typer.Exit(1)
     finally:
-        signal.signal(signal.SIGINT, previous_handler)
+        for signum, handler in previous_handlers.items():
+            signal.signal(signum, handler)
         monitor.close()
-    wall_s = time.perf_counter() - start
+    wall_s = time.perf_counter() - start  # this part; monitor.wall_s() counts the parts before a resume too
     if keep_checkpoint:
         save_checkpoint(run_dir, trainer, monitor)  # so that --resume --steps can go on from the end
     else:
@@ -554,7 +561,8 @@ def train(
     summary = {"success_rate": final.success_rate, "mean_return": final.mean_return,
                "eval_episodes": final.episodes, "steps": trainer.step, "episodes": trainer.episode,
                "best_step": monitor.best.step, "best_mean_return": monitor.best.mean_return,
-               "wall_s": round(wall_s, 2), "steps_per_s": round((trainer.step - start_step) / wall_s, 1),
+               "wall_s": round(monitor.wall_s(), 2), **({"wall_s_resumed": round(wall_s, 2)} if resume else {}),
+               "steps_per_s": round((trainer.step - start_step) / wall_s, 1),
                "device": str(trainer.agent.device), **final.metrics}
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     plot(run_dir, monitor.episodes, monitor.evaluations, title, names)

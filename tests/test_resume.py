@@ -1,5 +1,6 @@
 """Runs that survive: checkpoint, resume, Ctrl-C, kill -9, divergence, bad --resume input."""
 
+import json
 import os
 import signal
 import subprocess
@@ -52,14 +53,14 @@ def start(out):
     return process
 
 
-@pytest.mark.parametrize("how", ["SIGINT", "SIGKILL"])
+@pytest.mark.parametrize("how", ["SIGINT", "SIGTERM", "SIGKILL"])
 def test_interrupted_and_resumed_equals_uninterrupted(how, reference, tmp_path):
     out = tmp_path / "run"
     process = start(out)
     process.send_signal(getattr(signal, how))
     _, stderr = process.communicate(timeout=60)
-    if how == "SIGINT":
-        assert process.returncode == 130
+    if how != "SIGKILL":  # Ctrl-C and kill (SIGTERM): a checkpoint and the command that resumes
+        assert process.returncode == 128 + getattr(signal, how)
         assert f"man train --resume {out}" in stderr
     else:
         assert process.returncode == -signal.SIGKILL
@@ -102,9 +103,11 @@ def test_resume_lengthens_a_finished_run_and_refuses_other_options(reference, tm
     assert result.exit_code == 0 and "nothing to continue" in result.output
     assert {p.name: p.read_bytes() for p in short.iterdir()} == before
     (short / "best.pt").write_bytes((reference / "model.pt").read_bytes())  # best.pt of rows the checkpoint does not hold
+    before_wall = json.loads((short / "summary.json").read_text())["wall_s"]
     assert man_("train", "--resume", short, "--steps", 6000).exit_code == 0
     same_run(reference, short)  # best.pt comes back from the checkpoint
-
+    summary = json.loads((short / "summary.json").read_text())
+    assert summary["wall_s"] >= before_wall + summary["wall_s_resumed"] - 0.5  # the whole run's, not this part's
 
 def test_a_crash_while_writing_keeps_the_previous_checkpoint(reference, tmp_path, monkeypatch):
     out = tmp_path / "run"
