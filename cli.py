@@ -996,10 +996,12 @@ def compare(
                 *(["--target", t] if t is not None else []), *(["--lr", repr(rate)] if rate is not None else []),
                 *(["--steps", str(steps)] if steps is not None else []),
                 *(arg for name, value in zip(swept, values) for arg in (f"--{name.replace('_', '-')}", value)), *extra]
-        params = train_params(args)  # a bad option or value fails here, once, not in the runs
-        run_steps = params.get("steps") or default_config(env, params.get("preset", "default"), {
-            "reward": params.get("reward", "distance")}).steps
-        jobs_all.append(Job(name, out / name, args, run_steps, cost=(d or 1) * (1.5 if a in ("man", "branch") else 1)))
+        settings = run_settings(*train_context(args))[2]  # a bad option or value fails here, once, not in the runs
+        try:
+            man.Config(**settings).validate()
+        except ValueError as error:
+            fail(f"{error} (in the options of the runs)")
+        jobs_all.append(Job(name, out / name, args, settings["steps"], cost=(d or 1) * (1.5 if a in ("man", "branch") else 1)))
     unfinished = jobs_all if force else [job for job in jobs_all if not finished_run(job)]
     check_replay_memory(unfinished, jobs)
     to_run = unfinished if force else [resumed(job) for job in unfinished]

@@ -366,6 +366,8 @@ def test_compare_reuses_finished_runs_and_plot_redraws(comparison):
     (["maze", "--sweep", "seed=1,2"], "set by man compare's own options"),
     (["maze", "--sweep", "gamma=0.5", "--sweep", "gamma=0.9"], "set by man compare's own options or another --sweep"),
     (["maze", "--sweep", "gamma=0.5,fast"], "Invalid value for '--gamma'"),
+    (["maze", "--hidden", "0"], "every width must be at least 1"),
+    (["maze", "--sweep", "tau=0.5,0"], "tau must be in (0, 1], not 0.0"),
 ])
 def test_compare_refuses_bad_options(tmp_path, args, message):
     result = man_("compare", *args, "--out", tmp_path / "c")
