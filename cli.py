@@ -68,7 +68,16 @@ class OneLineErrors(TyperGroup):
 
 app = typer.Typer(cls=OneLineErrors, no_args_is_help=True, add_completion=False,
                   help="Multi-Action Networks (MAN) learning: train and evaluate agents.")
-console = Console()
+class PipeConsole(Console):
+    """rich's Console, except that a reader of stdout who goes away (``man train ... | head``)
+    stops the output, not the command: the run goes on and writes every file."""
+
+    def on_broken_pipe(self):
+        self.quiet = True
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
+console = PipeConsole()
 
 
 def fail(message: str):

@@ -163,6 +163,18 @@ def test_metrics_csv_grows_row_by_row_before_any_checkpoint(tmp_path):
     assert not (out / "checkpoint.pt").exists()
 
 
+def test_a_reader_of_stdout_that_goes_away_costs_no_file(tmp_path):
+    """``man train maze | head -1``: the pipe closes before the run prints anything."""
+    out = tmp_path / "run"
+    process = subprocess.Popen([sys.executable, "-m", "cli", "train", "maze", "--steps", "300", "--learning-starts", "100",
+                                "--hidden", "16", "--eval-episodes", "2", "--out", str(out)],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    process.stdout.close()
+    process.communicate(timeout=120)
+    assert process.returncode == 0
+    assert sorted(p.name for p in out.iterdir()) == sorted(cli.RUN_FILES)
+
+
 BAD_RESUME = ["missing folder", "no checkpoint", "truncated", "corrupt", "other format", "other env", "config not json"]
 
 
