@@ -124,7 +124,8 @@ def test_a_crash_while_writing_keeps_the_previous_checkpoint(reference, tmp_path
     monkeypatch.setattr(cli.torch, "save", dies_half_way)
     trainer = cli.man.Trainer(cli.envs.MazeEnv(3), cli.man.Config(steps=10, hidden=(16,)))
     with pytest.raises(OSError):
-        cli.save_checkpoint(out, trainer, types.SimpleNamespace(metric_rows=[], eval_rows=[]))
+        cli.save_checkpoint(out, trainer, types.SimpleNamespace(metric_rows=[], eval_rows=[], best_weights=None,
+                                                                wall_s=lambda: 0.0))
     assert (out / "checkpoint.pt").read_bytes() == good
 
 
