@@ -181,16 +181,15 @@ def save_checkpoint(run_dir: Path, trainer: man.Trainer, monitor: "Monitor"):
     whole. Weights that are no longer finite are never saved."""
     if not all(torch.isfinite(p).all() for p in trainer.agent.q_online.parameters()):
         raise man.Diverged(f"the weights stopped being finite by step {trainer.step}")
-    tmp = run_dir / "checkpoint.pt.tmp"
-    torch.save({**trainer.state_dict(), "metrics": monitor.metric_rows, "evals": monitor.eval_rows,
-                "best": monitor.best_weights, "wall_s": monitor.wall_s()}, tmp)
-    os.replace(tmp, run_dir / "checkpoint.pt")
+    save_torch({**trainer.state_dict(), "metrics": monitor.metric_rows, "evals": monitor.eval_rows,
+                "best": monitor.best_weights, "wall_s": monitor.wall_s()}, run_dir / "checkpoint.pt")
 
 
-def save_weights(weights: dict, path: Path):
-    """An agent's state dict (model.pt, best.pt), by a temporary file renamed: never half written."""
+def save_torch(obj, path: Path):
+    """``torch.save`` to a temporary file, then renamed: a crash in the middle of a write leaves
+    the previous file whole (checkpoint.pt, model.pt, best.pt)."""
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(weights, tmp)
+    torch.save(obj, tmp)
     os.replace(tmp, path)
 
 
@@ -222,12 +221,16 @@ def read_run(run_dir: Path, file: str, prefix: str = "") -> tuple[dict, dict]:
     return record, load(file, lambda path: torch.load(path, map_location="cpu", weights_only=True))
 
 
+def plain(value):
+    """An option's value as Config and the envs take it: an enum member's value, else itself."""
+    return value.value if isinstance(value, enum.Enum) else value
+
+
 def config_settings(params: dict) -> dict:
     """The ``man.Config`` fields from the options of 'man train': one option per field, of the
     field's name. A field without its option is a KeyError on every run, never a setting that
     silently keeps its default."""
-    settings = {f.name: params[f.name] for f in dataclasses.fields(man.Config)}
-    settings = {name: value.value if isinstance(value, enum.Enum) else value for name, value in settings.items()}
+    settings = {f.name: plain(params[f.name]) for f in dataclasses.fields(man.Config)}
     return {**settings, "hidden": parse_hidden(settings["hidden"])}
 
 
@@ -237,8 +240,7 @@ def run_settings(params: dict, given: set[str]) -> tuple[str, dict, dict]:
     env, preset = params["env"], params["preset"].value
     if preset == "paper" and env != "maze":
         fail(f"--preset paper is the maze's; {env!r} trains with its own defaults (README: 'Environments')")
-    env_options = {name: params[name].value if isinstance(params[name], enum.Enum) else params[name]
-                   for names in ENV_OPTIONS.values() for name in names}
+    env_options = {name: plain(params[name]) for names in ENV_OPTIONS.values() for name in names}
     if preset == "paper" and "obs" not in given:
         env_options["obs"] = "paper"  # the paper's observation goes with the paper's settings
     env_id, env_kwargs = env_spec(env, env_options, given & set(env_options))
@@ -292,7 +294,7 @@ class Monitor:
         self.best_weights = best_weights
         self.wall_before, self.started = wall_before, time.perf_counter()  # the run's wall time before this part
         if best_weights is not None:
-            save_weights(best_weights, run_dir / "best.pt")
+            save_torch(best_weights, run_dir / "best.pt")
 
     def __call__(self, event):
         if isinstance(event, man.Checkpoint):
@@ -316,7 +318,7 @@ class Monitor:
             self.evaluations.append(event)
             if self.best is None or event.mean_return > self.best.mean_return:
                 self.best, self.best_weights = event, cpu_copy(self.trainer.agent.state_dict())
-                save_weights(self.best_weights, self.run_dir / "best.pt")
+                save_torch(self.best_weights, self.run_dir / "best.pt")
         if self.progress is not None:
             self.progress.update(self.task, completed=self.trainer.step)
 
@@ -566,7 +568,7 @@ def train(
     else:
         (run_dir / "checkpoint.pt").unlink(missing_ok=True)
 
-    save_weights(trainer.agent.state_dict(), run_dir / "model.pt")
+    save_torch(trainer.agent.state_dict(), run_dir / "model.pt")
     summary = {"success_rate": final.success_rate, "mean_return": final.mean_return,
                "eval_episodes": final.episodes, "steps": trainer.step, "episodes": trainer.episode,
                "best_step": monitor.best.step, "best_mean_return": monitor.best.mean_return,
@@ -589,9 +591,9 @@ def train(
 # ---------------------------------------------------------------------------------------------
 
 
-def load_agent(run_dir: Path, weights: str, env, device: str) -> tuple[man.Config, man.Agent]:
-    """A run's settings and its agent for ``env``, with the weights of ``run_dir / weights``."""
-    record, state = read_run(run_dir, weights)
+def load_agent(run_dir: Path, record: dict, state: dict, env, device: str) -> tuple[man.Config, man.Agent]:
+    """A run's settings and its agent for ``env``, from its config.json (``record``) and weights
+    (``state``), as :func:`read_run` gives them."""
     try:
         config = man.Config(**{**recorded_settings(record), "device": device})
         config.validate()
@@ -613,13 +615,14 @@ def eval_run(
 ):
     """Rebuild a run's env and agent, load its weights and play evaluation episodes."""
     torch.set_num_threads(1)  # the fastest for these small nets, as in 'man train'
-    record = read_run(run_dir, WEIGHTS[policy.value])[0]
-    env = make_env(record["env_id"], eval_env_kwargs(record["env"], record["env_kwargs"]))
+    record, state = read_run(run_dir, WEIGHTS[policy.value])
+    eval_kwargs = eval_env_kwargs(record["env"], record["env_kwargs"])
+    env = make_env(record["env_id"], eval_kwargs)
     if save_images:
         if "rgb_array" not in env.metadata.get("render_modes", ()):
             fail(f"--save-images: {record['env']} does not render images")
-        env = make_env(record["env_id"], {**eval_env_kwargs(record["env"], record["env_kwargs"]), "render_mode": "rgb_array"})
-    config, agent = load_agent(run_dir, WEIGHTS[policy.value], env, device)
+        env = make_env(record["env_id"], {**eval_kwargs, "render_mode": "rgb_array"})
+    config, agent = load_agent(run_dir, record, state, env, device)
     images = run_dir / "images"
     if save_images:
         images.mkdir(exist_ok=True)
@@ -667,7 +670,7 @@ def table_i_score(run_dir: Path, record: dict, policy: str, episodes: int, devic
         if kept.get("protocol") == protocol:
             return kept["mean_normalized_score"]
     env = make_env(record["env_id"], protocol["eval_env_kwargs"])
-    _, agent = load_agent(run_dir, WEIGHTS[policy], env, device)
+    _, agent = load_agent(run_dir, *read_run(run_dir, WEIGHTS[policy]), env, device)
     task = progress.add_task(f"{run_dir.name}: {WEIGHTS[policy]}", total=episodes)
     evaluation = man.evaluate(agent, env, episodes, REPORT_SEED, TABLE_I_EPSILON,
                               episode_end=lambda i, env: progress.advance(task))
@@ -789,8 +792,14 @@ class Job(NamedTuple):
     name: str
     run_dir: Path
     args: list[str]
-    steps: int
+    env_id: str
+    env_kwargs: dict
+    settings: dict  # man.Config's fields, as run_settings resolves them from args
     cost: float  # a rough guess, for the order: the larger mazes first, MAN and branch before the flat agents
+
+    @property
+    def steps(self) -> int:
+        return self.settings["steps"]
 
 
 def train_context(args: list[str]) -> tuple[dict, set[str]]:
@@ -807,7 +816,7 @@ def train_context(args: list[str]) -> tuple[dict, set[str]]:
 def train_params(args: list[str]) -> dict:
     """{name: value} of the 'man train' options that ``args`` type."""
     params, given = train_context(args)
-    return {name: value.value if isinstance(value, enum.Enum) else value for name, value in params.items() if name in given}
+    return {name: plain(value) for name, value in params.items() if name in given}
 
 
 def gigabytes(n: float) -> str:
@@ -827,15 +836,13 @@ def check_replay_memory(jobs: list[Job], workers: int):
         return
     per_spec, needs = {}, []
     for job in jobs:
-        params, given = train_context(job.args)
-        env_id, env_kwargs, settings = run_settings(params, given)
-        spec = (env_id, json.dumps(env_kwargs, sort_keys=True), settings["buffer_size"])
+        spec = (job.env_id, json.dumps(job.env_kwargs, sort_keys=True), job.settings["buffer_size"])
         if spec not in per_spec:
-            env = make_env(env_id, env_kwargs)
+            env = make_env(job.env_id, job.env_kwargs)
             obs_shape, nvec = man.env_spaces(env)
             masked = man.env_mask(env.reset(seed=0)[1]) is not None
             env.close()
-            per_spec[spec] = man.buffer_bytes(man.make_buffer(settings["buffer_size"], obs_shape, nvec, masked))
+            per_spec[spec] = man.buffer_bytes(man.make_buffer(job.settings["buffer_size"], obs_shape, nvec, masked))
         needs.append(per_spec[spec])
     largest = [replay + RUN_MEMORY for replay in sorted(needs, reverse=True)]
     at_once = min(workers, len(jobs))
@@ -853,18 +860,26 @@ def recorded_value(record: dict, name: str):
     return record[name] if name in record else record.get("env_kwargs", {}).get(name)
 
 
+def changed_setting(record: dict, job: Job) -> tuple[str, object] | None:
+    """The first option of ``job`` that the run of ``record`` (its config.json) has another value
+    of, with the job's value; None if the run has the job's settings."""
+    for name, value in train_params(job.args).items():
+        if name not in ("env", "out", "force", "quiet") and recorded_value(record, name) != value:
+            return name, value
+    return None
+
+
 def finished_run(job: Job) -> bool:
     """Whether ``job.run_dir`` holds this run, finished. A finished run made with other
     settings is a usage error: its folder would be overwritten only with --force."""
     if not (job.run_dir / "summary.json").is_file() or not (job.run_dir / "config.json").is_file():
         return False
     record = json.loads((job.run_dir / "config.json").read_text())
-    for name, value in train_params(job.args).items():
-        if name in ("env", "out", "force", "quiet"):
-            continue
-        if recorded_value(record, name) != value:
-            fail(f"{job.run_dir} holds a finished run with {name} = {recorded_value(record, name)!r}, not {value!r}; "
-                 "choose another --out, or --force to run it again")
+    changed = changed_setting(record, job)
+    if changed is not None:
+        name, value = changed
+        fail(f"{job.run_dir} holds a finished run with {name} = {recorded_value(record, name)!r}, not {value!r}; "
+             "choose another --out, or --force to run it again")
     return True
 
 
@@ -874,9 +889,7 @@ def resumed(job: Job) -> Job:
     checkpoint, config = job.run_dir / "checkpoint.pt", job.run_dir / "config.json"
     if not checkpoint.is_file() or not config.is_file():
         return job
-    record = json.loads(config.read_text())
-    if any(recorded_value(record, name) != value for name, value in train_params(job.args).items()
-           if name not in ("env", "out", "force", "quiet")):
+    if changed_setting(json.loads(config.read_text()), job) is not None:
         return job
     return job._replace(args=["--resume", str(job.run_dir), "--quiet"])
 
@@ -1005,12 +1018,13 @@ def compare(
                 *(["--target", t] if t is not None else []), *(["--lr", repr(rate)] if rate is not None else []),
                 *(["--steps", str(steps)] if steps is not None else []),
                 *(arg for name, value in zip(swept, values) for arg in (f"--{name.replace('_', '-')}", value)), *extra]
-        settings = run_settings(*train_context(args))[2]  # a bad option or value fails here, once, not in the runs
+        env_id, env_kwargs, settings = run_settings(*train_context(args))  # a bad option or value fails here, once
         try:
             man.Config(**settings).validate()
         except ValueError as error:
             fail(f"{error} (in the options of the runs)")
-        jobs_all.append(Job(name, out / name, args, settings["steps"], cost=(d or 1) * (1.5 if a in ("man", "branch") else 1)))
+        jobs_all.append(Job(name, out / name, args, env_id, env_kwargs, settings,
+                            cost=(d or 1) * (1.5 if a in ("man", "branch") else 1)))
     unfinished = jobs_all if force else [job for job in jobs_all if not finished_run(job)]
     check_replay_memory(unfinished, jobs)
     to_run = unfinished if force else [resumed(job) for job in unfinished]
