@@ -87,24 +87,34 @@ def random_transitions(env, count, rng):
         yield s, a, r, state(env), terminated
 
 
-def greedy_success(agent, env) -> float:
-    """Fraction of start cells from which the greedy policy reaches the target within
-    ``env.max_steps`` steps. The greedy policy and the maze are deterministic, so one step from
-    every cell gives the whole map, and each start is then followed on the map."""
+def greedy_returns(agent, env, gamma=1.0) -> dict:
+    """{start cell: (discounted return, success)} of the greedy policy, followed for
+    ``env.max_steps`` steps from every start cell. The greedy policy and the maze are
+    deterministic, so one step from every cell gives the whole map, and each start is then
+    followed on the map."""
     env.reset()
-    step = {}
+    move = {}
     for s in states(env):
         env.position = np.array(s)
-        _, _, terminated, _, info = env.step(agent.act(s, explore=False))
-        step[s] = "win" if info["is_success"] else "lose" if terminated else state(env)
-    wins = 0
-    for s in step:
-        for _ in range(env.max_steps):
-            s = step[s]
+        _, r, terminated, _, info = env.step(agent.act(s, explore=False))
+        move[s] = (r, "win" if info["is_success"] else "lose" if terminated else state(env))
+    out = {}
+    for start in move:
+        s, total = start, 0.0
+        for t in range(env.max_steps):
+            r, s = move[s]
+            total += gamma**t * r
             if s in ("win", "lose"):
                 break
-        wins += s == "win"
-    return wins / len(step)
+        out[start] = (total, s == "win")
+    return out
+
+
+def greedy_success(agent, env) -> float:
+    """Fraction of start cells from which the greedy policy reaches the target within
+    ``env.max_steps`` steps."""
+    returns = greedy_returns(agent, env)
+    return sum(won for _, won in returns.values()) / len(returns)
 
 
 def max_error(agent, v_star) -> float:

@@ -26,7 +26,7 @@ import itertools
 import numpy as np
 
 import man
-from _common import agents, command_line, episode, learning_curves, maze, save, show, state, states, value_iteration
+from _common import agents, command_line, episode, greedy_returns, learning_curves, maze, save, show, state, value_iteration
 
 NAME = "coupled"
 COUPLINGS = {"uncoupled": None, "one axis per step": 1}  # the maze's max_moving
@@ -46,27 +46,6 @@ class OptimalPolicy:
             return r + (0.0 if terminated else self.gamma * self.v_star[state(self.env)])
 
         return max(self.joint, key=backup)
-
-
-def greedy_returns(agent, env, gamma) -> dict:
-    """{start cell: (discounted return, success)} of the greedy policy, followed for
-    ``env.max_steps`` steps from every start cell (the maze and the policy are deterministic)."""
-    env.reset()
-    move = {}
-    for s in states(env):
-        env.position = np.array(s)
-        _, r, terminated, _, info = env.step(agent.act(s, explore=False))
-        move[s] = (r, "win" if info["is_success"] else "lose" if terminated else state(env))
-    out = {}
-    for start in move:
-        s, total = start, 0.0
-        for t in range(env.max_steps):
-            r, s = move[s]
-            total += gamma**t * r
-            if s in ("win", "lose"):
-                break
-        out[start] = (total, s == "win")
-    return out
 
 
 def score(agent, env, gamma, v_star) -> dict:
