@@ -10,10 +10,27 @@ The algorithm is in ``man.py``, the environments in ``envs.py``.
 
 from __future__ import annotations
 
+import signal
+import sys
+import threading
+
+# Ctrl-C in the seconds it takes to import torch: a one-line exit, not a traceback. The
+# handler of the importing program comes back once the imports are done (the last lines of
+# this block); 'man train' then has its own, which checkpoints.
+def _interrupted_while_starting(signum, frame):
+    print("man: interrupted while starting; nothing was written", file=sys.stderr)
+    sys.exit(130)
+
+
+_STARTING = threading.current_thread() is threading.main_thread()
+if _STARTING:
+    _previous_sigint = signal.signal(signal.SIGINT, _interrupted_while_starting)
+
 import ast
 import contextlib
 import csv
 import dataclasses
+import datetime
 import enum
 import importlib.util
 import itertools
@@ -21,10 +38,9 @@ import json
 import math
 import os
 import platform
-import signal
+import shutil
 import statistics
 import subprocess
-import sys
 import time
 from collections import deque
 from pathlib import Path
@@ -38,18 +54,22 @@ from rich.live import Live
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn, TimeRemainingColumn
 from rich.table import Table
 from rich.text import Text
-from typer._click.exceptions import ClickException, NoArgsIsHelpError, UsageError
+from click.exceptions import ClickException, NoArgsIsHelpError, UsageError
 from typer.core import TyperGroup
 
 import envs
 import man
+
+if _STARTING:
+    signal.signal(signal.SIGINT, _previous_sigint)
 
 MAZE, ATARI, ALGORITHM, RUN = "Maze (--dims, --size, --max-steps)", "Atari (--game)", "Algorithm", "Run"
 RUN_FILES = ("config.json", "metrics.csv", "eval.csv", "summary.json", "model.pt", "best.pt", "curve.png", "checkpoint.pt")
 
 
 class OneLineErrors(TyperGroup):
-    """Every usage error, ours or Typer's, as one line on stderr with exit code 2."""
+    """Every usage error, ours or Typer's, as one line on stderr with exit code 2. (Ctrl-C
+    outside a training loop, which has its own way out, is Typer's: exit code 130, no traceback.)"""
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
         try:
@@ -66,8 +86,21 @@ class OneLineErrors(TyperGroup):
         sys.exit(code if isinstance(code, int) else 0)
 
 
-app = typer.Typer(cls=OneLineErrors, no_args_is_help=True, add_completion=False,
+app = typer.Typer(cls=OneLineErrors, no_args_is_help=True, add_completion=False, rich_markup_mode="markdown",
                   help="Multi-Action Networks (MAN) learning: train and evaluate agents.")
+def show_version(value: bool):
+    if value:
+        typer.echo(f"man {man.__version__} (python {platform.python_version()}, torch {torch.__version__}, "
+                   f"gymnasium {gym.__version__})")
+        raise typer.Exit()
+
+
+@app.callback()
+def options(version: bool = typer.Option(False, "--version", callback=show_version, is_eager=True,
+                                         help="Print the version of man and of what it runs on, and exit.")):
+    """Multi-Action Networks (MAN) learning: train and evaluate agents."""
+
+
 class PipeConsole(Console):
     """rich's Console, except that a reader of stdout who goes away (``man train ... | head``)
     stops the output, not the command: the run goes on and writes every file."""
@@ -100,9 +133,9 @@ def parse_hidden(text: str) -> tuple[int, ...]:
     try:
         widths = tuple(int(w) for w in text.split(","))
     except ValueError:
-        raise typer.BadParameter(f"{text!r} is not a comma-separated list of widths, e.g. 256,512,256")
+        raise typer.BadParameter(f"{text!r} is not a comma-separated list of widths, e.g. 256,512,256", param_hint="'--hidden'")
     if min(widths) < 1:
-        raise typer.BadParameter(f"{text!r}: every width must be at least 1")
+        raise typer.BadParameter(f"{text!r}: every width must be at least 1", param_hint="'--hidden'")
     return widths
 
 
@@ -111,11 +144,23 @@ def parse_hidden(text: str) -> tuple[int, ...]:
 # ---------------------------------------------------------------------------------------------
 
 
+# the optional packages of each extra of pyproject.toml, by the module a missing one is
+EXTRAS = {"pybullet": "stack", "ale_py": "atari", "cv2": "atari", "tensorboard": "tensorboard"}
+NEEDS_EXTRA = {envs.ENVS["stack"]: "stack", envs.ENVS["atari"]: "atari"}  # the envs that need one
+
+
+def pip_hint(extra: str) -> str:
+    return f"pip install -e '.[{extra}]' in the project's folder (README: 'Install')"
+
+
 def make_env(env_id: str, env_kwargs: dict):
     """``gymnasium.make`` with the errors a person can fix turned into usage errors."""
     try:
         return gym.make(env_id, **env_kwargs)
-    except (gym.error.Error, ModuleNotFoundError, ImportError, ValueError, TypeError) as error:
+    except (ModuleNotFoundError, gym.error.DependencyNotInstalled) as error:
+        extra = EXTRAS.get(getattr(error, "name", None)) or NEEDS_EXTRA.get(env_id)
+        fail(f"cannot make env {env_id!r}: {error}" + (f"; {pip_hint(extra)}" if extra else ""))
+    except (gym.error.Error, ImportError, ValueError, TypeError) as error:
         fail(f"cannot make env {env_id!r}: {error}")
 
 
@@ -168,6 +213,32 @@ def metric_names(env) -> tuple[str, ...]:
 # ---------------------------------------------------------------------------------------------
 # man train
 # ---------------------------------------------------------------------------------------------
+
+
+def stop_signals(ctx: typer.Context) -> list[int]:
+    """Ctrl-C and SIGTERM (kill, Slurm, Ray, container shutdowns), from now until the command
+    ends: the signals that came, in a list, which the training loop reads after each step.
+    The handlers that were there come back when the command ends."""
+    interrupted = []
+    previous = {signum: signal.signal(signum, lambda signum, frame: interrupted.append(signum))
+                for signum in (signal.SIGINT, signal.SIGTERM)}
+    ctx.call_on_close(lambda: [signal.signal(signum, handler) for signum, handler in previous.items()])
+    return interrupted
+
+
+def tensorboard_writer():
+    """torch's SummaryWriter class, or a usage error that names the extra to install."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ModuleNotFoundError:
+        fail(f"--tensorboard needs the tensorboard package: {pip_hint('tensorboard')}")
+
+    def writer(run_dir: Path, step: int):
+        # purge_step: a resumed run hides the events of the steps after its checkpoint, which
+        # it plays again, as metrics.csv drops their rows
+        return SummaryWriter(str(run_dir / "tensorboard"), purge_step=step or None)
+
+    return writer
 
 
 class SpeedColumn(ProgressColumn):
@@ -237,7 +308,7 @@ def config_settings(params: dict) -> dict:
 def run_settings(params: dict, given: set[str]) -> tuple[str, dict, dict]:
     """The env id, env kwargs and ``man.Config`` settings of a new run of 'man train', from
     its options (``params``: every option's value; ``given``: the names of those typed)."""
-    env, preset = params["env"], params["preset"].value
+    env, preset = params["env"], plain(params["preset"])
     if preset == "paper" and env != "maze":
         fail(f"--preset paper is the maze's; {env!r} trains with its own defaults (README: 'Environments')")
     env_options = {name: plain(params[name]) for names in ENV_OPTIONS.values() for name in names}
@@ -275,8 +346,11 @@ class Monitor:
     ``names``: the env's episode metrics, a column each (blank where an episode has none)."""
 
     def __init__(self, run_dir: Path, trainer: man.Trainer, progress: Progress | None, task,
-                 names: tuple[str, ...] = (), rows=([], []), best_weights=None, wall_before=0.0):
+                 names: tuple[str, ...] = (), rows=([], []), best_weights=None, wall_before=0.0,
+                 clipped=False, log_every: float | None = None, tensorboard=None):
         self.run_dir, self.trainer, self.progress, self.task, self.names = run_dir, trainer, progress, task, names
+        # clipped: the training env clips its rewards (Atari), so a training return is no score
+        self.clipped, self.log_every, self.tensorboard = clipped, log_every, tensorboard
         self.means = tuple(f"mean_{name}" for name in names)
         self.metric_rows, self.eval_rows = [list(r) for r in rows[0]], [list(r) for r in rows[1]]
         self.episodes = [man.Episode(*r[:4], bool(r[4]), {n: v for n, v in zip(names, r[5:]) if v != ""})
@@ -293,6 +367,7 @@ class Monitor:
         self.best = max(self.evaluations, key=lambda e: e.mean_return, default=None)
         self.best_weights = best_weights
         self.wall_before, self.started = wall_before, time.perf_counter()  # the run's wall time before this part
+        self.last_line = self.last_speed = (self.started, trainer.step)  # (time, step) of the last line, of the last speed
         if best_weights is not None:
             save_torch(best_weights, run_dir / "best.pt")
 
@@ -300,6 +375,8 @@ class Monitor:
         if isinstance(event, man.Checkpoint):
             self.metrics_file.flush()
             self.eval_file.flush()
+            if self.tensorboard is not None:
+                self.tensorboard.flush()
             save_checkpoint(self.run_dir, self.trainer, self)
             return
         if isinstance(event, man.Episode):
@@ -310,12 +387,17 @@ class Monitor:
             self.metric_rows.append(row)
             self.episodes.append(event)
             self.recent.append((event.return_, event.success))
+            if self.tensorboard is not None:
+                self.log_scalars("train", {"return": event.return_, "length": event.length, "success": int(event.success),
+                                           **event.metrics, **self.training_state()})
         else:
             row = [*event[:4], *(event.metrics.get(mean, "") for mean in self.means)]
             self.evals.writerow(row)
             self.eval_file.flush()
             self.eval_rows.append(row)
             self.evaluations.append(event)
+            if self.tensorboard is not None:
+                self.log_scalars("eval", {"mean_return": event.mean_return, "success_rate": event.success_rate, **event.metrics})
             if self.best is None or event.mean_return > self.best.mean_return:
                 self.best, self.best_weights = event, cpu_copy(self.trainer.agent.state_dict())
                 save_torch(self.best_weights, self.run_dir / "best.pt")
@@ -327,20 +409,48 @@ class Monitor:
             self.progress.update(self.task, completed=self.trainer.step)
         return Text(self.stats(), style="dim")
 
+    def log_scalars(self, group: str, values: dict):
+        """TensorBoard: each value as the scalar ``group/name`` (the CSV's column names) at this step."""
+        for name, value in values.items():
+            if not (isinstance(value, float) and math.isnan(value)):
+                self.tensorboard.add_scalar(f"{group}/{name}", value, self.trainer.step)
+
+    def training_state(self) -> dict:
+        """ε, the last loss and the steps per second since the last call."""
+        now, step = time.perf_counter(), self.trainer.step
+        speed = (step - self.last_speed[1]) / max(now - self.last_speed[0], 1e-9)
+        self.last_speed = (now, step)
+        return {"epsilon": self.trainer.agent.epsilon, "loss": self.trainer.last_loss, "steps_per_s": speed}
+
+    def tick(self):
+        """Called at every step. Where no live display shows the progress (nohup, a redirect,
+        a batch job's log), a plain line every ``log_every`` seconds."""
+        now, step = time.perf_counter(), self.trainer.step
+        if self.log_every is None or now - self.last_line[0] < self.log_every:
+            return
+        speed = (step - self.last_line[1]) / (now - self.last_line[0])
+        self.last_line = (now, step)
+        total = self.trainer.config.steps
+        left = f"{datetime.timedelta(seconds=round((total - step) / speed))} left" if speed > 0 else "… left"
+        console.print(f"step {step:,}/{total:,} ({step / total:.0%}) · {speed:,.0f} steps/s · {left} · {self.stats()}",
+                      markup=False, highlight=False, soft_wrap=True)
+
     def stats(self) -> str:
         n = len(self.recent)
         line = f"ε {self.trainer.agent.epsilon:.2f}"
         if not math.isnan(self.trainer.last_loss):
             line += f" · loss {self.trainer.last_loss:.3f}"
         if n:
-            line += f" · return {sum(r for r, _ in self.recent) / n:.1f}"
+            line += f" · {'clipped return' if self.clipped else 'return'} {sum(r for r, _ in self.recent) / n:.1f}"
             if not self.names:
                 line += f" · success {sum(s for _, s in self.recent) / n:.0%}"
         if self.evaluations:
             last = self.evaluations[-1]
             if self.names:
-                line += f" · eval return {last.mean_return:.1f}" + "".join(
-                    f", {name} {last.metrics[mean]:.2f}" for name, mean in zip(self.names, self.means) if mean in last.metrics)
+                shown = [(name, last.metrics[mean]) for name, mean in zip(self.names, self.means) if mean in last.metrics]
+                if not self.clipped:  # the evaluation's return is its score where training clips
+                    shown.insert(0, ("return", last.mean_return))
+                line += " · eval " + ", ".join(f"{name.replace('_', ' ')} {metric_text(name, value)}" for name, value in shown)
             else:
                 line += f" · greedy {last.success_rate:.0%} / {last.mean_return:.1f}"
         return line
@@ -352,6 +462,8 @@ class Monitor:
     def close(self):
         self.metrics_file.close()
         self.eval_file.close()
+        if self.tensorboard is not None:
+            self.tensorboard.close()
 
 
 def run_folder(out: Path | None, env_name: str, agent: str, force: bool) -> Path:
@@ -376,9 +488,11 @@ def versions() -> dict:
 
 
 def plot(run_dir: Path, episodes: list[man.Episode], evaluations: list[man.Evaluation], title: str,
-         names: tuple[str, ...] = ()):
+         names: tuple[str, ...] = (), clipped: bool = False):
     """curve.png: training return (mean of 100 episodes) and evaluations against steps; then the
-    evaluations' success rate, or the mean of each episode metric where the env has them."""
+    evaluations' success rate, or the mean of each episode metric where the env has them.
+    ``clipped``: the training rewards are clipped (Atari), so the training return has its
+    panel alone, and the evaluations' raw return is in the score's panel."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -391,9 +505,12 @@ def plot(run_dir: Path, episodes: list[man.Episode], evaluations: list[man.Evalu
         returns = [e.return_ for e in episodes]
         window = [sum(returns[max(0, i - 99): i + 1]) / len(returns[max(0, i - 99): i + 1]) for i in range(len(returns))]
         left.plot([e.step for e in episodes], window, label="training (ε-greedy), mean of 100 episodes")
-    left.plot([e.step for e in evaluations], [e.mean_return for e in evaluations], "o-", label="evaluation")
-    left.set(xlabel="environment steps", ylabel="episode return", title="Return")
-    left.legend()
+    if not clipped:
+        left.plot([e.step for e in evaluations], [e.mean_return for e in evaluations], "o-", label="evaluation")
+    left.set(xlabel="environment steps", ylabel="clipped episode return" if clipped else "episode return",
+             title="Training: clipped return" if clipped else "Return")
+    if left.get_legend_handles_labels()[0]:  # a short Atari run may end before its first episode
+        left.legend()
     for axis, (key, label) in zip(axes[1:], panels):
         values = [e.success_rate if key == "success_rate" else e.metrics.get(key, math.nan) for e in evaluations]
         axis.plot([e.step for e in evaluations], values, "o-", color="tab:green")
@@ -406,12 +523,17 @@ def plot(run_dir: Path, episodes: list[man.Episode], evaluations: list[man.Evalu
     plt.close(fig)
 
 
+def metric_text(name: str, value: float) -> str:
+    """An episode metric as printed: a human-normalised score (a fraction) as a percentage."""
+    return f"{value:.1%}" if name.endswith("normalized_score") else f"{value:.2f}"
+
+
 def evaluation_rows(evaluation: man.Evaluation, epsilon: float) -> dict:
     """The summary table's lines of an evaluation: success or the env's metrics, and the return."""
     rows = {} if evaluation.metrics else {"greedy success": f"{evaluation.success_rate:.0%} of {evaluation.episodes} episodes"}
     rows["greedy mean return" if epsilon == 0 else f"mean return (ε = {epsilon:g})"] = f"{evaluation.mean_return:.2f}"
     for key, value in evaluation.metrics.items():
-        rows[key.replace("_", " ")] = f"{value:.1%}" if key == "mean_normalized_score" else f"{value:.2f}"
+        rows[key.replace("_", " ")] = metric_text(key, value)
     if evaluation.metrics:
         rows["episodes"] = f"{evaluation.episodes} evaluation episodes"
     return rows
@@ -426,10 +548,25 @@ def summary_table(title: str, rows: dict) -> Table:
     return table
 
 
-@app.command()
+# Typer joins the lines of an epilog and makes each blank line a line break: one example a paragraph
+TRAIN_EXAMPLES = """**Examples**
+
+- `man train maze --dims 6`: MAN on the 6-D maze (729 joint actions)
+
+- `man train maze --dims 6 --agent dqn`: the flat DQN baseline
+
+- `man train maze --dims 4 --max-moving 2`: the coupled maze
+
+- `man train atari --game Breakout`: Atari, with Table I's settings
+
+- `man train --resume RUN_DIR --steps N`: go on, or lengthen a finished run
+"""
+
+
+@app.command(epilog=TRAIN_EXAMPLES)
 def train(
     ctx: typer.Context,
-    env: str = typer.Argument(None, help="maze, stack, atari, or any gymnasium id; 'module:Env-v0' imports module first. Not with --resume."),
+    env: str = typer.Argument(None, metavar="ENV", show_default=False, help="maze, stack, atari, or any gymnasium id; 'module:Env-v0' imports module first. Not with --resume."),
     dims: int = typer.Option(2, min=1, help="Maze dimensions N (3^N joint actions).", rich_help_panel=MAZE),
     size: int = typer.Option(20, min=2, help="Cells per maze axis.", rich_help_panel=MAZE),
     max_steps: int = typer.Option(40, min=1, help="Maze episode length (truncation).", rich_help_panel=MAZE),
@@ -437,7 +574,7 @@ def train(
     reward: Rewards = typer.Option("distance", help="Maze reward: 'distance' (the paper's shaping) or 'sparse' (+100 at the target, −10 off the grid, 0 otherwise).", rich_help_panel=MAZE),
     max_moving: int = typer.Option(None, min=1, help="Maze: at most this many axes may move in one step; a joint action that moves more is illegal (−10, episode over). Couples the sub-actions (README: 'Environments'). Default: no limit.", rich_help_panel=MAZE),
     game: str = typer.Option("Boxing", help="Atari game: one of Table I's 12, or any ALE game.", rich_help_panel=ATARI),
-    agent: Agents = typer.Option(MAZE_DEFAULTS.agent, help="Agent: MAN, or the flat DQN / Double DQN baselines.", rich_help_panel=ALGORITHM),
+    agent: Agents = typer.Option(MAZE_DEFAULTS.agent, help="Agent: man; the flat dqn and ddqn (Double DQN) baselines; or branch, MAN without the enriched state (independent heads).", rich_help_panel=ALGORITHM),
     target: Targets = typer.Option(MAZE_DEFAULTS.target, help="Reading of the MAN target (README: 'The target').", rich_help_panel=ALGORITHM),
     preset: Presets = typer.Option("default", help="Maze only. 'paper': the paper's 256-512-256 nets, MSE, γ 0.99, 10k burn-in and observation; options given beside it win.", rich_help_panel=ALGORITHM),
     hidden: str = typer.Option(",".join(map(str, MAZE_DEFAULTS.hidden)), help="Hidden widths of each Q-network's head, comma-separated.", rich_help_panel=ALGORITHM),
@@ -457,11 +594,11 @@ def train(
     explore: Explorations = typer.Option(MAZE_DEFAULTS.explore, help="ε-greedy per sub-action ('sub', Algorithm 1) or per joint action ('joint').", rich_help_panel=ALGORITHM),
     loss: Losses = typer.Option(MAZE_DEFAULTS.loss, help="TD loss (the paper: mse).", rich_help_panel=ALGORITHM),
     steps: int = typer.Option(MAZE_DEFAULTS.steps, min=1, help="Environment steps.", rich_help_panel=RUN),
-    seed: int = typer.Option(MAZE_DEFAULTS.seed, help="Seed of weights, exploration, replay and env.", rich_help_panel=RUN),
+    seed: int = typer.Option(MAZE_DEFAULTS.seed, min=0, help="Seed of weights, exploration, replay and env.", rich_help_panel=RUN),
     eval_every: int = typer.Option(MAZE_DEFAULTS.eval_every, min=0, help="Greedy evaluation every that many steps (0: at the end only).", rich_help_panel=RUN),
     eval_episodes: int = typer.Option(MAZE_DEFAULTS.eval_episodes, min=1, help="Episodes per evaluation.", rich_help_panel=RUN),
     eval_epsilon: float = typer.Option(MAZE_DEFAULTS.eval_epsilon, min=0.0, max=1.0, help="ε of the evaluation episodes (0: greedy).", rich_help_panel=RUN),
-    eval_seed: int = typer.Option(MAZE_DEFAULTS.eval_seed, help="Evaluation episode i resets its env with seed EVAL_SEED + i.", rich_help_panel=RUN),
+    eval_seed: int = typer.Option(MAZE_DEFAULTS.eval_seed, min=0, help="Evaluation episode i resets its env with seed EVAL_SEED + i.", rich_help_panel=RUN),
     device: str = typer.Option(MAZE_DEFAULTS.device, help="auto, cpu or cuda.", rich_help_panel=RUN),
     threads: int = typer.Option(1, min=1, help="torch CPU threads (1 is fastest for these small nets).", rich_help_panel=RUN),
     checkpoint_every: int = typer.Option(10_000, min=0, help="Write checkpoint.pt every that many steps (0: only on Ctrl-C).", rich_help_panel=RUN),
@@ -470,6 +607,8 @@ def train(
     out: Path = typer.Option(None, help="Run folder (default: runs/ENV-AGENT-TIME).", rich_help_panel=RUN),
     force: bool = typer.Option(False, "--force", help="Overwrite the run in --out.", rich_help_panel=RUN),
     quiet: bool = typer.Option(False, "--quiet", help="Print only the summary.", rich_help_panel=RUN),
+    log_every: float = typer.Option(30.0, min=1.0, help="Where stdout is not a terminal (nohup, a redirect, a batch job): a progress line every that many seconds.", rich_help_panel=RUN),
+    tensorboard: bool = typer.Option(False, "--tensorboard", help="Also log to RUN_DIR/tensorboard/ (the tensorboard extra): the CSVs' columns, loss, ε and steps/s; 'tensorboard --logdir runs' shows every run.", rich_help_panel=RUN),
 ):
     """Train an agent on an env; writes a run folder (README: 'The run folder').
 
@@ -477,17 +616,19 @@ def train(
     any other env with man.Config's, unless an option is given (README: 'Environments').
     """
     given = {name for name in ctx.params if ctx.get_parameter_source(name).name != "DEFAULT"}
+    interrupted = stop_signals(ctx)
     if resume is not None:
         record, state = load_checkpoint(resume)
-        changed = sorted(given - {"resume", "steps", "quiet", "keep_checkpoint"})
+        changed = sorted(given - {"resume", "steps", "quiet", "keep_checkpoint", "log_every"})
         if changed:
             fail(f"{'ENV' if changed[0] == 'env' else '--' + changed[0].replace('_', '-')} would change the "
-                 "resumed run: beside --resume only --steps (raised), --quiet and --keep-checkpoint/--drop-checkpoint may be given")
+                 "resumed run: beside --resume only --steps (raised), --quiet, --log-every and --keep-checkpoint/--drop-checkpoint may be given")
         if steps < record["steps"] and "steps" in given:
             fail(f"--steps {steps} is below the run's {record['steps']}: a resumed run can only be lengthened")
         env, env_id, env_kwargs, threads = record["env"], record["env_id"], record["env_kwargs"], record["threads"]
         if "keep_checkpoint" not in given:
             keep_checkpoint = record.get("keep_checkpoint")
+        tensorboard = record.get("tensorboard", False)
         settings = recorded_settings(record)
         settings["steps"] = steps if "steps" in given else record["steps"]
         if (resume / "summary.json").is_file() and state["step"] >= settings["steps"]:
@@ -500,6 +641,7 @@ def train(
         env_id, env_kwargs, settings = run_settings(ctx.params, given)
     if keep_checkpoint is None:
         keep_checkpoint = env not in DROP_CHECKPOINT
+    summary_writer = tensorboard_writer() if tensorboard else None
     torch.set_num_threads(threads)
     eval_kwargs = eval_env_kwargs(env, env_kwargs)
     train_env, eval_env = make_env(env_id, env_kwargs), make_env(env_id, eval_kwargs)
@@ -516,6 +658,10 @@ def train(
             trainer.load_state_dict(state)
         except (ValueError, KeyError, RuntimeError) as error:
             fail(f"--resume {resume}: the checkpoint does not fit the run's config.json ({error})")
+    if interrupted:  # in the seconds of making the envs and the agent: nothing is written yet
+        typer.echo("man train: interrupted before training started; nothing was written", err=True)
+        raise typer.Exit(128 + interrupted[0])
+    if resume is not None:
         run_dir = resume
     else:
         run_dir = run_folder(out, env, config.agent, force)
@@ -525,29 +671,37 @@ def train(
             fail(f"--out {run_dir}: cannot make the run folder ({error.strerror})")
         for name in RUN_FILES:  # --force: nothing of the old run may survive beside the new one
             (run_dir / name).unlink(missing_ok=True)
-    record = {"env": env, "env_id": env_id, "env_kwargs": env_kwargs, "eval_env_kwargs": eval_kwargs, "preset": preset.value if resume is None else record["preset"],
-              "threads": threads, "keep_checkpoint": keep_checkpoint, **dataclasses.asdict(config), "versions": versions()}
+        shutil.rmtree(run_dir / "tensorboard", ignore_errors=True)
+    record = {"env": env, "env_id": env_id, "env_kwargs": env_kwargs, "eval_env_kwargs": eval_kwargs, "preset": plain(preset) if resume is None else record["preset"],
+              "threads": threads, "keep_checkpoint": keep_checkpoint, "tensorboard": tensorboard,
+              **dataclasses.asdict(config), "versions": versions()}
     (run_dir / "config.json").write_text(json.dumps(record, indent=2) + "\n")
 
     title = f"{config.agent.upper()} on {env}" + (f" {env_kwargs['dims']}-D" if "dims" in env_kwargs else "") + (
         f" {env_kwargs['game']}" if "game" in env_kwargs else "")
-    names = metric_names(train_env)
-    progress = None if quiet else Progress(
-        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), SpeedColumn(),
-        TimeRemainingColumn(), console=console)
+    names, clipped = metric_names(train_env), bool(train_env.metadata.get("clipped_reward"))
+    # on a terminal a live display; elsewhere (nohup, a redirect) a plain line every --log-every s
+    live_display, plain_lines = not quiet and console.is_terminal, not quiet and not console.is_terminal
+    progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), SpeedColumn(),
+                        TimeRemainingColumn(), console=console) if live_display else None
     task = progress.add_task(title, total=config.steps, completed=trainer.step) if progress else None
     monitor = Monitor(run_dir, trainer, progress, task, names, (state["metrics"], state["evals"]) if resume else ([], []),
-                      state.get("best") if resume else None, state.get("wall_s", 0.0) if resume else 0.0)
+                      state.get("best") if resume else None, state.get("wall_s", 0.0) if resume else 0.0,
+                      clipped, log_every if plain_lines else None,
+                      summary_writer(run_dir, trainer.step) if summary_writer else None)
     live = Live(Group(progress, monitor), console=console) if progress else contextlib.nullcontext()
-    interrupted = []  # Ctrl-C, or SIGTERM (kill, Slurm, container shutdowns): the same way out
-    previous_handlers = {signum: signal.signal(signum, lambda signum, frame: interrupted.append(signum))
-                         for signum in (signal.SIGINT, signal.SIGTERM)}
+    if plain_lines:
+        console.print(f"{title}: {'resumed at step ' + format(trainer.step, ',') + ', ' if resume else ''}"
+                      f"{config.steps:,} steps; run folder {run_dir}", markup=False, highlight=False, soft_wrap=True)
+
+    def stop() -> bool:  # asked at every step
+        monitor.tick()
+        return bool(interrupted)
+
     start, start_step = time.perf_counter(), trainer.step
     try:
         with live:
-            final = trainer.run(monitor, stop=lambda: bool(interrupted))
-        if progress and not console.is_terminal:
-            console.print()  # a live display that is not a terminal ends without a newline
+            final = trainer.run(monitor, stop=stop)
         if final is None:  # Ctrl-C or SIGTERM: the current step is done, save it
             monitor.close()
             save_checkpoint(run_dir, trainer, monitor)
@@ -559,8 +713,6 @@ def train(
         typer.echo(f"man train: error: {error}; training stopped, {kept}", err=True)
         raise typer.Exit(1)
     finally:
-        for signum, handler in previous_handlers.items():
-            signal.signal(signum, handler)
         monitor.close()
     wall_s = time.perf_counter() - start  # this part; monitor.wall_s() counts the parts before a resume too
     if keep_checkpoint:
@@ -576,7 +728,7 @@ def train(
                "steps_per_s": round((trainer.step - start_step) / wall_s, 1),
                "device": str(trainer.agent.device), **final.metrics}
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    plot(run_dir, monitor.episodes, monitor.evaluations, title, names)
+    plot(run_dir, monitor.episodes, monitor.evaluations, title, names, clipped)
     console.print(summary_table(f"{title}: summary", {
         **evaluation_rows(final, config.eval_epsilon),
         "steps": f"{trainer.step:,} ({trainer.episode:,} episodes)",
@@ -604,25 +756,57 @@ def load_agent(run_dir: Path, record: dict, state: dict, env, device: str) -> tu
     return config, agent
 
 
+class TrainedRun(NamedTuple):
+    """What :func:`load` gives: a run's agent, its evaluation env and its settings."""
+
+    agent: man.Agent
+    env: gym.Env  # the run's evaluation env (Atari: whole games, raw rewards)
+    config: man.Config
+    record: dict  # the run's config.json
+
+
+def open_run(run_dir: Path, policy: str = "final", device: str = "cpu", render_mode: str | None = None) -> TrainedRun:
+    """The agent of a run folder with the weights of ``policy`` ('final': model.pt, 'best':
+    best.pt), its evaluation env and its settings; a usage error says what is missing or does
+    not fit."""
+    record, state = read_run(Path(run_dir), WEIGHTS[policy])
+    kwargs = eval_env_kwargs(record["env"], record["env_kwargs"])
+    env = make_env(record["env_id"], kwargs if render_mode is None else {**kwargs, "render_mode": render_mode})
+    config, agent = load_agent(Path(run_dir), record, state, env, device)
+    return TrainedRun(agent, env, config, record)
+
+
+def load(run_dir: str | Path, policy: str = "final", device: str = "cpu") -> TrainedRun:
+    """A trained agent in Python, as 'man eval' plays it (README: 'Python API')::
+
+        agent, env, config, _ = cli.load("runs/maze-man-TIME")
+        man.evaluate(agent, env, config.eval_episodes, config.eval_seed, config.eval_epsilon)
+
+    A run folder that is missing a file, or does not fit this version, is a ValueError."""
+    if policy not in WEIGHTS:
+        raise ValueError(f"policy {policy!r}: choose 'final' (model.pt) or 'best' (best.pt)")
+    try:
+        return open_run(Path(run_dir), policy, device)
+    except UsageError as error:
+        raise ValueError(error.format_message()) from None
+
+
 @app.command("eval")
 def eval_run(
-    run_dir: Path = typer.Argument(..., help="A run folder written by 'man train'."),
+    run_dir: Path = typer.Argument(..., metavar="RUN_DIR", show_default=False, help="A run folder written by 'man train'."),
     episodes: int = typer.Option(None, min=1, help="Episodes (default: the run's --eval-episodes)."),
-    seed: int = typer.Option(None, help="Seed of episode 0 (default: the run's evaluation seed, which repeats its final evaluation)."),
+    seed: int = typer.Option(None, min=0, help="Seed of episode 0 (default: the run's evaluation seed, which repeats its final evaluation)."),
     policy: Policies = typer.Option("final", help="The weights: 'final' (model.pt) or 'best' (best.pt, those of the run's best evaluation)."),
     device: str = typer.Option("cpu", help="cpu, cuda or auto."),
     save_images: bool = typer.Option(False, "--save-images", help="Write the last frame of each episode to RUN_DIR/images/ (envs that render rgb_array)."),
 ):
     """Rebuild a run's env and agent, load its weights and play evaluation episodes."""
     torch.set_num_threads(1)  # the fastest for these small nets, as in 'man train'
-    record, state = read_run(run_dir, WEIGHTS[policy.value])
-    eval_kwargs = eval_env_kwargs(record["env"], record["env_kwargs"])
-    env = make_env(record["env_id"], eval_kwargs)
+    agent, env, config, record = open_run(run_dir, plain(policy), device)
     if save_images:
         if "rgb_array" not in env.metadata.get("render_modes", ()):
             fail(f"--save-images: {record['env']} does not render images")
-        env = make_env(record["env_id"], {**eval_kwargs, "render_mode": "rgb_array"})
-    config, agent = load_agent(run_dir, record, state, env, device)
+        agent, env, config, record = open_run(run_dir, plain(policy), device, render_mode="rgb_array")
     images = run_dir / "images"
     if save_images:
         images.mkdir(exist_ok=True)
@@ -636,7 +820,7 @@ def eval_run(
     evaluation = man.evaluate(agent, env, episodes, config.eval_seed if seed is None else seed,
                               config.eval_epsilon, episode_end=save_image if save_images else None)
     how = "greedy evaluation" if config.eval_epsilon == 0 else "evaluation"
-    console.print(summary_table(f"{config.agent.upper()} on {record['env']}: {how} of {WEIGHTS[policy.value]}", {
+    console.print(summary_table(f"{config.agent.upper()} on {record['env']}: {how} of {WEIGHTS[plain(policy)]}", {
         "run folder": str(run_dir), **evaluation_rows(evaluation, config.eval_epsilon),
         **({"images": f"{episodes} PNG in {images}"} if save_images else {}),
     }))
@@ -682,7 +866,7 @@ def table_i_score(run_dir: Path, record: dict, policy: str, episodes: int, devic
 
 @app.command()
 def report(
-    run_dirs: list[Path] = typer.Argument(..., help="Run folders of 'man train atari'."),
+    run_dirs: list[Path] = typer.Argument(..., metavar="RUN_DIR...", show_default=False, help="Run folders of 'man train atari'."),
     policy: Policies = typer.Option("best", help="The weights scored: 'best' (best.pt, the run's best evaluation during training, as van Hasselt et al. report) or 'final' (model.pt)."),
     episodes: int = typer.Option(TABLE_I_EPISODES, min=1, help="Fresh evaluation episodes per run (Table I: 100)."),
     device: str = typer.Option("auto", help="auto, cpu or cuda."),
@@ -708,7 +892,7 @@ def report(
                   console=console, transient=True) as progress:
         for run in records:
             label = curve_label(run.config, varying) + (" shared torso" if run.config.get("shared_torso") and "shared_torso" not in varying else "")
-            score = table_i_score(run.run_dir, run.config, policy.value, episodes, device, progress)
+            score = table_i_score(run.run_dir, run.config, plain(policy), episodes, device, progress)
             ours.setdefault((run.config["env_kwargs"]["game"], label), []).append((score, run.summary["steps"]))
     agents = list(dict.fromkeys(label for _, label in sorted(ours, key=lambda key: key[1])))
     games = [game for game in envs.ATARI_SCORES if any(g == game for g, _ in ours)]
@@ -720,7 +904,7 @@ def report(
             runs = ours.get((game, agent), [])
             cells[game].append(100 * sum(s for s, _ in runs) / len(runs) if runs else math.nan)
             steps[game, agent] = sorted({n for _, n in runs})
-    weights = "the best evaluation's weights (best.pt)" if policy.value == "best" else "the final weights (model.pt)"
+    weights = "the best evaluation's weights (best.pt)" if plain(policy) == "best" else "the final weights (model.pt)"
     table = Table(title=f"Table I: human-normalised score, %. Ours: {weights}, {episodes} fresh episodes each, "
                         f"no-op starts, ε {TABLE_I_EPSILON}, at most 5 minutes (paper: DQN/DDQN 50M frames, MAN 10M agent steps)",
                   title_justify="left")
@@ -864,7 +1048,7 @@ def changed_setting(record: dict, job: Job) -> tuple[str, object] | None:
     """The first option of ``job`` that the run of ``record`` (its config.json) has another value
     of, with the job's value; None if the run has the job's settings."""
     for name, value in train_params(job.args).items():
-        if name not in ("env", "out", "force", "quiet") and recorded_value(record, name) != value:
+        if name not in ("env", "out", "force", "quiet", "log_every", "tensorboard") and recorded_value(record, name) != value:
             return name, value
     return None
 
@@ -911,7 +1095,7 @@ def result_line(run_dir: Path) -> str:
     record = json.loads((run_dir / "config.json").read_text())
     parts = [f"return {summary['mean_return']:.1f}"]
     means = [key for key in summary if key.startswith("mean_") and key != "mean_return"]
-    parts += [f"{key[5:]} {summary[key]:.2f}" for key in means] or [f"success {summary['success_rate']:.0%}"]
+    parts += [f"{key[5:].replace('_', ' ')} {metric_text(key, summary[key])}" for key in means] or [f"success {summary['success_rate']:.0%}"]
     return f"{' · '.join(parts)} · {summary['wall_s']:.0f} s ({record['steps']:,} steps)"
 
 
@@ -962,7 +1146,7 @@ def run_jobs(jobs: list[Job], workers: int, quiet: bool) -> list[Job]:
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
 def compare(
     ctx: typer.Context,
-    env: str = typer.Argument(..., help="maze, stack, atari, or any gymnasium id."),
+    env: str = typer.Argument(..., metavar="ENV", show_default=False, help="maze, stack, atari, or any gymnasium id."),
     agents: str = typer.Option("man,dqn,ddqn", help="Agents, comma-separated: man, dqn, ddqn, branch."),
     targets: str = typer.Option(None, help="MAN's target readings, comma-separated (default: paper); the other agents have one."),
     seeds: int = typer.Option(3, min=1, help="Seeds 0..N-1 of every pairing."),
@@ -1122,7 +1306,9 @@ def over_seeds(members: list[RunRecord], metric: str) -> list[tuple[int, int, fl
 
 def format_mean_std(metric: str, values: tuple[float, float]) -> str:
     mean, std = values
-    return f"{mean:.0%} ± {std:.0%}" if metric == "success_rate" else f"{mean:.2f} ± {std:.2f}"
+    if metric == "success_rate":
+        return f"{mean:.0%} ± {std:.0%}"
+    return f"{metric_text(metric, mean)} ± {metric_text(metric, std)}"
 
 
 def differs(records: list[RunRecord], value: Callable[[RunRecord], object]) -> bool:
@@ -1234,7 +1420,7 @@ def draw_comparison(run_dirs: list[Path], out: Path):
 
 @app.command("plot")
 def plot_runs(
-    run_dirs: list[Path] = typer.Argument(..., help="Run folders, or folders of them (e.g. a 'man compare' --out)."),
+    run_dirs: list[Path] = typer.Argument(..., metavar="RUN_DIR...", show_default=False, help="Run folders, or folders of them (e.g. a 'man compare' --out)."),
     out: Path = typer.Option(None, help="Folder for the figures and summary.csv (default: the runs' common folder)."),
 ):
     """Draw the figures and the summary table of 'man compare' from existing run folders."""
@@ -1256,9 +1442,9 @@ def tabular_experiments() -> dict[str, Path]:
 
 @app.command()
 def tabular(
-    name: str = typer.Argument(None, help="The experiment; leave it out to list them."),
+    name: str = typer.Argument(None, metavar="NAME", show_default=False, help="The experiment; leave it out to list them."),
     out: Path = typer.Option(Path("runs/tabular"), help="Folder for NAME.png and NAME.csv."),
-    seed: int = typer.Option(0, help="Seed."),
+    seed: int = typer.Option(0, min=0, help="Seed."),
     quick: bool = typer.Option(False, "--quick", help="A small configuration, well under a minute."),
 ):
     """Run a tabular experiment of tabular/ (the same as python tabular/NAME.py)."""

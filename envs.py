@@ -14,11 +14,35 @@ Importing this module registers them with gymnasium:
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
+
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
 ENVS = {"maze": "man/Maze-v0", "stack": "man/Stack-v0", "atari": "man/Atari-v0"}
+
+
+@contextlib.contextmanager
+def no_banner():
+    """Sends the process's stdout and stderr to /dev/null meanwhile, at the file-descriptor
+    level: pybullet (at its import) and the ALE (at its first emulator) print a start-up banner
+    from C code, which no Python redirect reaches. Python's exceptions still come through."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(1), os.dup(2)]
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in (*saved, devnull):
+            os.close(fd)
 
 
 class MazeEnv(gym.Env):
@@ -319,7 +343,8 @@ class StackEnv(gym.Env):
 
     def _connect(self, world=()):
         """A physics client of its own, with the table and the blocks of ``world`` in it."""
-        import pybullet as p
+        with no_banner():
+            import pybullet as p
 
         self._client = p.connect(p.DIRECT)
         self._new_world(world)
@@ -751,7 +776,12 @@ class ClipReward(gym.RewardWrapper):
     """Training only: rewards clipped to [-1, 1] (Mnih et al. 2015).
 
     gymnasium's ``ClipReward`` does the same with a lambda inside, which does not pickle.
+    ``metadata["clipped_reward"]`` says so, for whoever shows the returns beside raw scores.
     """
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.metadata = {**env.metadata, "clipped_reward": True}
 
     def reward(self, reward):
         return float(np.clip(reward, -1.0, 1.0))
@@ -836,9 +866,10 @@ def make_atari(game="Boxing", training=True, noop_max=30, max_episode_frames=108
     # frameskip 1: AtariPreprocessing repeats the action itself, to max-pool the last two frames.
     # It reads the screens from the emulator; obs_type grayscale only makes the AtariEnv's own
     # observation, which it drops, cheaper than RGB (7% more steps/s).
-    env = AtariEnv(names[game], obs_type="grayscale", frameskip=1, repeat_action_probability=0.0,
-                   full_action_space=True, max_num_frames_per_episode=max_episode_frames,
-                   render_mode=render_mode)
+    with no_banner():
+        env = AtariEnv(names[game], obs_type="grayscale", frameskip=1, repeat_action_probability=0.0,
+                       full_action_space=True, max_num_frames_per_episode=max_episode_frames,
+                       render_mode=render_mode)
     env = EmulatorState(env)
     env = gym.wrappers.AtariPreprocessing(env, noop_max=int(noop_max), frame_skip=4, screen_size=84)
     env = GameScore(env, game)

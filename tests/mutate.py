@@ -367,6 +367,10 @@ MUTANTS = [
            "h = float(after.max() > before.max() + SAME)", "h = 0.0", STACK),
     mutant("stack-flatter-unchanged", "an unchanged bumpiness earns +1", "envs.py",
            "if flat_after < flat_before - SAME:", "if flat_after <= flat_before + SAME:", STACK),
+    mutant("banner-shown", "pybullet's and the ALE's start-up banners reach the user", "envs.py",
+           "        os.dup2(devnull, 1)\n        os.dup2(devnull, 2)\n", "", ENVS),
+    mutant("clipped-reward-unsaid", "the training env clips its rewards without saying so", "envs.py",
+           '"clipped_reward": True', '"clipped_reward": False', ATARI),
 ]
 
 

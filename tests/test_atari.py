@@ -133,6 +133,8 @@ def test_training_env_ends_episodes_at_a_lost_life_and_goes_on_with_the_game():
     env = make_atari(LIVES_GAME, training=True)
     _, info = env.reset(seed=0)
     assert info["lives"] == 4
+    # it says that it clips, for whoever shows its returns (the evaluation env does not clip)
+    assert env.metadata["clipped_reward"] and "clipped_reward" not in make_atari(LIVES_GAME, training=False).metadata
     for a in random_actions(1, 5_000):
         obs, reward, terminated, truncated, info = env.step(a)
         assert -1.0 <= reward <= 1.0

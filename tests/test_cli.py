@@ -3,6 +3,7 @@
 import csv
 import dataclasses
 import json
+import sys
 import textwrap
 
 import pytest
@@ -178,6 +179,7 @@ BAD_TRAIN = {
     "eps decay steps malformed": ["maze", "--eps-decay-steps", "x"],
     "loss unknown": ["maze", "--loss", "l1"],
     "seed malformed": ["maze", "--seed", "1.5"],
+    "seed negative": ["maze", "--seed", "-1"],
     "eval every negative": ["maze", "--eval-every", "-1"],
     "eval episodes 0": ["maze", "--eval-episodes", "0"],
     "threads 0": ["maze", "--threads", "0"],
@@ -399,3 +401,77 @@ def test_compare_sweep_runs_every_combination(tmp_path):
         for obs in ("paper", "relative"):
             config = json.loads((out / f"maze-man-gamma{gamma}-obs{obs}-s0" / "config.json").read_text())
             assert (config["gamma"], config["env_kwargs"]["obs"]) == (float(gamma), obs)
+
+
+@pytest.mark.parametrize("args, option", [(["--hidden", "0"], "'--hidden'"), (["--hidden", "8,x"], "'--hidden'"),
+                                          (["--seed", "-1"], "'--seed'"), (["--eval-seed", "-1"], "'--eval-seed'")])
+def test_an_error_names_its_option(args, option, tmp_path):
+    result = man_("train", "maze", *args, "--steps", 10, "--out", tmp_path / "r")
+    assert result.exit_code == 2 and option in result.stderr, result.stderr
+    assert not (tmp_path / "r").exists()
+
+
+def test_help_shows_flags_as_flags_the_arguments_and_examples():
+    def help_of(command):
+        return runner.invoke(cli.app, [command, "--help"], prog_name="man", env={"COLUMNS": "200"}).output
+
+    text = help_of("train")
+    assert "Usage: man train [OPTIONS] [ENV]" in text and "{env}" not in text
+    assert "<bool>" not in text and "BOOLEAN" not in text
+    force = next(line for line in text.splitlines() if "--force " in line)
+    assert force.split("--force")[1].split()[0] == "Overwrite"  # no value between the flag and its help
+    assert "maze, stack, atari, or any gymnasium id" in text  # the argument's help is shown
+    assert "branch" in next(line for line in text.splitlines() if "--agent " in line)
+    assert "man train maze --dims 4 --max-moving 2" in text  # the examples
+    for command, usage in (("eval", "RUN_DIR"), ("report", "RUN_DIR..."), ("compare", "ENV"), ("plot", "RUN_DIR...")):
+        assert f"Usage: man {command} [OPTIONS] {usage}" in help_of(command)
+
+
+def test_version():
+    result = man_("--version")
+    assert result.exit_code == 0 and result.output.startswith(f"man {man.__version__} (python ")
+
+
+def test_load_gives_the_agent_that_man_eval_plays(run_dir):
+    agent, env, config, record = cli.load(run_dir)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    final = man.evaluate(agent, env, config.eval_episodes, config.eval_seed, config.eval_epsilon)
+    assert final.mean_return == summary["mean_return"] and record["env"] == "maze"
+    agent, env, config, _ = cli.load(str(run_dir), policy="best")
+    best = man.evaluate(agent, env, config.eval_episodes, config.eval_seed, config.eval_epsilon)
+    assert best.mean_return == summary["best_mean_return"]
+    with pytest.raises(ValueError, match="has no config.json"):
+        cli.load(run_dir.parent)
+    with pytest.raises(ValueError, match="policy 'last'"):
+        cli.load(run_dir, policy="last")
+
+
+@pytest.mark.parametrize("env, module, extra", [("stack", "pybullet", "stack"), ("atari", "ale_py", "atari")])
+def test_a_missing_extra_names_the_pip_command(env, module, extra, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, module, None)  # import pybullet / ale_py now fails, as if not installed
+    result = man_("train", env, "--steps", 10, "--out", tmp_path / "r")
+    assert result.exit_code == 2 and f"pip install -e '.[{extra}]'" in result.stderr, result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and not (tmp_path / "r").exists()
+
+
+def test_tensorboard_without_its_package_names_the_pip_command(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "tensorboard", None)
+    monkeypatch.delitem(sys.modules, "torch.utils.tensorboard", raising=False)
+    result = man_("train", "maze", "--tensorboard", "--steps", 10, "--out", tmp_path / "r")
+    assert result.exit_code == 2 and "pip install -e '.[tensorboard]'" in result.stderr, result.stderr
+    assert not (tmp_path / "r").exists()
+
+
+def test_the_atari_display_keeps_the_clipped_return_apart_and_shows_a_percentage(tmp_path):
+    import envs
+
+    trainer = man.Trainer(envs.MazeEnv(2), man.Config(hidden=(8,)))
+    monitor = cli.Monitor(tmp_path, trainer, None, None, ("score", "normalized_score"), clipped=True)
+    monitor(man.Episode(30, 1, 3.0, 30, False, {"score": 12.0, "normalized_score": 0.25}))
+    monitor(man.Evaluation(30, 12.0, 0.0, 1, {"mean_score": 12.0, "mean_normalized_score": 0.25}))
+    line = monitor.stats()
+    assert "clipped return 3.0" in line and "eval score 12.00, normalized score 25.0%" in line, line
+    assert "eval return" not in line  # the evaluation's return is its score: one number, one name
+    monitor.close()
+    rows = cli.evaluation_rows(monitor.evaluations[-1], 0.05)
+    assert rows["mean normalized score"] == "25.0%"

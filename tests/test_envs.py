@@ -1,5 +1,8 @@
 """The maze (Section V-A): spaces, every reward case, seeding."""
 
+import subprocess
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -138,3 +141,12 @@ def test_bad_arguments_are_refused():
     env.reset(seed=0)
     with pytest.raises(ValueError):
         env.step([3, 1])
+
+
+def test_pybullet_and_the_ale_print_no_start_up_banner():
+    pytest.importorskip("pybullet")
+    pytest.importorskip("ale_py")
+    code = ("import gymnasium as gym, envs; gym.make('man/Stack-v0').reset(seed=0); "
+            "envs.make_atari('Pong').reset(seed=0); print('made both')")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert (result.stdout, result.stderr) == ("made both\n", "")

@@ -1,5 +1,6 @@
 """Runs that survive: checkpoint, resume, Ctrl-C, kill -9, divergence, bad --resume input."""
 
+import csv
 import json
 import os
 import signal
@@ -209,3 +210,81 @@ def test_bad_resume_is_one_line_exit_2_and_touches_nothing(problem, reference, t
         assert "config.json cannot be read, it is damaged" in result.stderr  # the damaged file, named
     assert "Traceback" not in result.output and len(result.stderr.strip().splitlines()) == 1, result.stderr
     assert ({p.name: p.read_bytes() for p in out.iterdir()} if out.exists() else None) == before
+
+
+def test_ctrl_c_while_starting_is_one_line_and_writes_nothing(tmp_path):
+    """Ctrl-C in the second or two it takes to import torch."""
+    process = subprocess.Popen([sys.executable, "-m", "cli", "train", "maze", "--out", str(tmp_path / "run")],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(0.5)  # python is up (0.02 s), torch not yet imported (1.5 s here)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130 and stderr.strip() == "man: interrupted while starting; nothing was written", stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_ctrl_c_while_making_the_envs_is_one_line_and_writes_nothing(tmp_path, monkeypatch):
+    make_env = cli.make_env
+
+    def slow_make_env(*args):  # Ctrl-C comes while the envs are made (an Atari emulator takes a second)
+        os.kill(os.getpid(), signal.SIGINT)
+        return make_env(*args)
+
+    monkeypatch.setattr(cli, "make_env", slow_make_env)
+    result = man_("train", "maze", "--steps", 100, "--out", tmp_path / "run")
+    assert result.exit_code == 130 and "interrupted before training started; nothing was written" in result.stderr
+    assert not (tmp_path / "run").exists()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # Ctrl-C is Python's own again
+
+
+def test_plain_progress_lines_where_stdout_is_not_a_terminal(tmp_path):
+    """``nohup man train ... > log``: the log says how far the run is while it runs."""
+    out = tmp_path / "run"
+    process = subprocess.Popen([sys.executable, "-m", "cli", "train", "maze", "--dims", "3", "--steps", "100000",
+                                "--hidden", "16", "--eval-every", "0", "--log-every", "1", "--out", str(out)],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        first = process.stdout.readline()
+        lines = [process.stdout.readline() for _ in range(2)]  # each within seconds, not at the end
+        assert process.poll() is None
+    finally:
+        process.send_signal(signal.SIGTERM)
+        process.communicate(timeout=60)
+    assert first.startswith(f"MAN on maze 3-D: 100,000 steps; run folder {out}"), first
+    for line in lines:
+        assert line.startswith("step ") and "/100,000 (" in line and " steps/s · " in line and " · ε " in line, line
+    steps = [int(line.split()[1].split("/")[0].replace(",", "")) for line in lines]
+    assert 0 < steps[0] < steps[1] < 100_000
+
+
+def scalars(run_dir) -> dict:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run_dir / "tensorboard"))
+    events.Reload()
+    return {tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
+
+
+def test_tensorboard_logs_the_csv_columns_and_a_resumed_run_hides_its_replayed_steps(tmp_path):
+    pytest.importorskip("tensorboard")
+    out = tmp_path / "run"
+    process = subprocess.Popen([sys.executable, "-m", "cli", "train", "maze", "--steps", "3000", *RUN, "--tensorboard",
+                                "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (out / "checkpoint.pt").exists():
+        assert process.poll() is None and time.time() < deadline, process.communicate()
+        time.sleep(0.02)
+    time.sleep(0.5)  # episodes after the checkpoint, which the resumed run plays again
+    process.kill()
+    process.communicate()
+    assert man_("train", "--resume", out).exit_code == 0
+    logged = scalars(out)
+    assert {"train/return", "train/length", "train/success", "train/loss", "train/epsilon", "train/steps_per_s",
+            "eval/mean_return", "eval/success_rate"} <= set(logged)
+    with open(out / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert logged["train/return"] == [(int(r["step"]), pytest.approx(float(r["return"]))) for r in rows]
+    assert logged["train/length"] == [(int(r["step"]), int(r["length"])) for r in rows]
+    with open(out / "eval.csv") as f:
+        evals = list(csv.DictReader(f))
+    assert logged["eval/mean_return"] == [(int(r["step"]), pytest.approx(float(r["mean_return"]))) for r in evals]
