@@ -617,88 +617,144 @@ def train(
     """
     given = {name for name in ctx.params if ctx.get_parameter_source(name).name != "DEFAULT"}
     interrupted = stop_signals(ctx)
-    if resume is not None:
-        record, state = load_checkpoint(resume)
-        changed = sorted(given - {"resume", "steps", "quiet", "keep_checkpoint", "log_every"})
-        if changed:
-            fail(f"{'ENV' if changed[0] == 'env' else '--' + changed[0].replace('_', '-')} would change the "
-                 "resumed run: beside --resume only --steps (raised), --quiet, --log-every and --keep-checkpoint/--drop-checkpoint may be given")
-        if steps < record["steps"] and "steps" in given:
-            fail(f"--steps {steps} is below the run's {record['steps']}: a resumed run can only be lengthened")
-        env, env_id, env_kwargs, threads = record["env"], record["env_id"], record["env_kwargs"], record["threads"]
-        if "keep_checkpoint" not in given:
-            keep_checkpoint = record.get("keep_checkpoint")
-        tensorboard = record.get("tensorboard", False)
-        settings = recorded_settings(record)
-        settings["steps"] = steps if "steps" in given else record["steps"]
-        if (resume / "summary.json").is_file() and state["step"] >= settings["steps"]:
-            typer.echo(f"{resume} is a finished run of {state['step']:,} steps: nothing to continue, nothing changed "
-                       "(--steps N, larger, lengthens it)")
-            return
-    else:
-        if env is None:
-            fail("give an ENV to train on, or --resume RUN_DIR")
-        env_id, env_kwargs, settings = run_settings(ctx.params, given)
-    if keep_checkpoint is None:
-        keep_checkpoint = env not in DROP_CHECKPOINT
-    summary_writer = tensorboard_writer() if tensorboard else None
-    torch.set_num_threads(threads)
-    eval_kwargs = eval_env_kwargs(env, env_kwargs)
-    train_env, eval_env = make_env(env_id, env_kwargs), make_env(env_id, eval_kwargs)
-    try:
-        config = man.Config(**settings)
-        trainer = man.Trainer(train_env, config, eval_env)
-        trainer.state_dict()  # a checkpoint holds the env: find out now if it cannot, not at Ctrl-C
-    except ValueError as error:
-        fail(str(error))
-    if resume is not None:
-        if state.get("env_id") != env_id:
-            fail(f"--resume {resume}: the checkpoint comes from env {state.get('env_id')!r}, the run's config.json says {env_id!r}")
-        try:
-            trainer.load_state_dict(state)
-        except (ValueError, KeyError, RuntimeError) as error:
-            fail(f"--resume {resume}: the checkpoint does not fit the run's config.json ({error})")
+    plan = resumed_plan(resume, ctx.params, given) if resume is not None else new_plan(ctx.params, given)
+    if plan is None:  # a finished run with nothing to continue: left as it is
+        return
+    trainer, train_env = make_trainer(plan, resume)
     if interrupted:  # in the seconds of making the envs and the agent: nothing is written yet
         typer.echo("man train: interrupted before training started; nothing was written", err=True)
         raise typer.Exit(128 + interrupted[0])
-    if resume is not None:
-        run_dir = resume
-    else:
-        run_dir = run_folder(out, env, config.agent, force)
+    run_dir = resume if resume is not None else new_run_folder(out, plan.env, trainer.config.agent, force)
+    write_config(run_dir, plan, trainer.config)
+    final, monitor, part_s = run_live(run_dir, plan, trainer, train_env, quiet, log_every, interrupted)
+    write_results(run_dir, plan, trainer, monitor, final, part_s)
+
+
+# The steps of 'man train': resolve the settings (of a new run, or of the run to resume), make
+# the trainer, open the run folder, train with a live display, write the results.
+
+
+class RunPlan(NamedTuple):
+    """What 'man train' is about to run, fresh or resumed: what config.json records."""
+
+    env: str  # the short name or id typed
+    env_id: str
+    env_kwargs: dict
+    settings: dict  # man.Config's fields
+    preset: str
+    threads: int
+    keep_checkpoint: bool
+    tensorboard: bool
+    state: dict | None = None  # the checkpoint of a resumed run
+
+    @property
+    def title(self) -> str:
+        kwargs = self.env_kwargs
+        return (f"{self.settings['agent'].upper()} on {self.env}" + (f" {kwargs['dims']}-D" if "dims" in kwargs else "")
+                + (f" {kwargs['game']}" if "game" in kwargs else ""))
+
+
+def new_plan(params: dict, given: set[str]) -> RunPlan:
+    """The plan of a new run, from the options of 'man train'."""
+    if params["env"] is None:
+        fail("give an ENV to train on, or --resume RUN_DIR")
+    env_id, env_kwargs, settings = run_settings(params, given)
+    keep = params["keep_checkpoint"]
+    return RunPlan(params["env"], env_id, env_kwargs, settings, plain(params["preset"]), params["threads"],
+                   params["env"] not in DROP_CHECKPOINT if keep is None else keep, params["tensorboard"])
+
+
+def resumed_plan(run_dir: Path, params: dict, given: set[str]) -> RunPlan | None:
+    """The plan of a run that goes on from its checkpoint: its config.json's, with a larger
+    --steps if given; None for a finished run with nothing to continue."""
+    record, state = load_checkpoint(run_dir)
+    changed = sorted(given - {"resume", "steps", "quiet", "keep_checkpoint", "log_every"})
+    if changed:
+        fail(f"{'ENV' if changed[0] == 'env' else '--' + changed[0].replace('_', '-')} would change the "
+             "resumed run: beside --resume only --steps (raised), --quiet, --log-every and --keep-checkpoint/--drop-checkpoint may be given")
+    steps = params["steps"] if "steps" in given else record["steps"]
+    if steps < record["steps"]:
+        fail(f"--steps {steps} is below the run's {record['steps']}: a resumed run can only be lengthened")
+    if (run_dir / "summary.json").is_file() and state["step"] >= steps:
+        typer.echo(f"{run_dir} is a finished run of {state['step']:,} steps: nothing to continue, nothing changed "
+                   "(--steps N, larger, lengthens it)")
+        return None
+    keep = params["keep_checkpoint"] if "keep_checkpoint" in given else record.get("keep_checkpoint")
+    return RunPlan(record["env"], record["env_id"], record["env_kwargs"], {**recorded_settings(record), "steps": steps},
+                   record["preset"], record["threads"], record["env"] not in DROP_CHECKPOINT if keep is None else keep,
+                   record.get("tensorboard", False), state)
+
+
+def make_trainer(plan: RunPlan, resume: Path | None) -> tuple[man.Trainer, gym.Env]:
+    """The trainer of the plan (a resumed one at its checkpoint, from run folder ``resume``)
+    and its training env."""
+    if plan.tensorboard:
+        tensorboard_writer()  # a missing package is a usage error now, not after training
+    torch.set_num_threads(plan.threads)
+    train_env = make_env(plan.env_id, plan.env_kwargs)
+    eval_env = make_env(plan.env_id, eval_env_kwargs(plan.env, plan.env_kwargs))
+    try:
+        trainer = man.Trainer(train_env, man.Config(**plan.settings), eval_env)
+        trainer.state_dict()  # a checkpoint holds the env: find out now if it cannot, not at Ctrl-C
+    except ValueError as error:
+        fail(str(error))
+    if plan.state is not None:
+        if plan.state.get("env_id") != plan.env_id:
+            fail(f"--resume {resume}: the checkpoint comes from env {plan.state.get('env_id')!r}, the run's config.json says {plan.env_id!r}")
         try:
-            run_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as error:
-            fail(f"--out {run_dir}: cannot make the run folder ({error.strerror})")
-        for name in RUN_FILES:  # --force: nothing of the old run may survive beside the new one
-            (run_dir / name).unlink(missing_ok=True)
-        shutil.rmtree(run_dir / "tensorboard", ignore_errors=True)
-    record = {"env": env, "env_id": env_id, "env_kwargs": env_kwargs, "eval_env_kwargs": eval_kwargs, "preset": plain(preset) if resume is None else record["preset"],
-              "threads": threads, "keep_checkpoint": keep_checkpoint, "tensorboard": tensorboard,
+            trainer.load_state_dict(plan.state)
+        except (ValueError, KeyError, RuntimeError) as error:
+            fail(f"--resume {resume}: the checkpoint does not fit the run's config.json ({error})")
+    return trainer, train_env
+
+
+def new_run_folder(out: Path | None, env: str, agent: str, force: bool) -> Path:
+    """The folder of a new run, made and emptied of any earlier run's files (--force)."""
+    run_dir = run_folder(out, env, agent, force)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        fail(f"--out {run_dir}: cannot make the run folder ({error.strerror})")
+    for name in RUN_FILES:  # --force: nothing of the old run may survive beside the new one
+        (run_dir / name).unlink(missing_ok=True)
+    shutil.rmtree(run_dir / "tensorboard", ignore_errors=True)
+    return run_dir
+
+
+def write_config(run_dir: Path, plan: RunPlan, config: man.Config):
+    record = {"env": plan.env, "env_id": plan.env_id, "env_kwargs": plan.env_kwargs,
+              "eval_env_kwargs": eval_env_kwargs(plan.env, plan.env_kwargs), "preset": plan.preset,
+              "threads": plan.threads, "keep_checkpoint": plan.keep_checkpoint, "tensorboard": plan.tensorboard,
               **dataclasses.asdict(config), "versions": versions()}
     (run_dir / "config.json").write_text(json.dumps(record, indent=2) + "\n")
 
-    title = f"{config.agent.upper()} on {env}" + (f" {env_kwargs['dims']}-D" if "dims" in env_kwargs else "") + (
-        f" {env_kwargs['game']}" if "game" in env_kwargs else "")
+
+def run_live(run_dir: Path, plan: RunPlan, trainer: man.Trainer, train_env, quiet: bool, log_every: float,
+             interrupted: list[int]) -> tuple[man.Evaluation, Monitor, float]:
+    """Train to the end with the live display (or plain lines), metrics.csv and eval.csv row
+    by row and the checkpoints; returns the final evaluation, the monitor and this part's wall
+    time. Ctrl-C or SIGTERM: a checkpoint and the command that resumes; divergence: exit 1."""
+    state, config = plan.state, trainer.config
     names, clipped = metric_names(train_env), bool(train_env.metadata.get("clipped_reward"))
     # on a terminal a live display; elsewhere (nohup, a redirect) a plain line every --log-every s
     live_display, plain_lines = not quiet and console.is_terminal, not quiet and not console.is_terminal
     progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), SpeedColumn(),
                         TimeRemainingColumn(), console=console) if live_display else None
-    task = progress.add_task(title, total=config.steps, completed=trainer.step) if progress else None
-    monitor = Monitor(run_dir, trainer, progress, task, names, (state["metrics"], state["evals"]) if resume else ([], []),
-                      state.get("best") if resume else None, state.get("wall_s", 0.0) if resume else 0.0,
+    task = progress.add_task(plan.title, total=config.steps, completed=trainer.step) if progress else None
+    monitor = Monitor(run_dir, trainer, progress, task, names, (state["metrics"], state["evals"]) if state else ([], []),
+                      state.get("best") if state else None, state.get("wall_s", 0.0) if state else 0.0,
                       clipped, log_every if plain_lines else None,
-                      summary_writer(run_dir, trainer.step) if summary_writer else None)
+                      tensorboard_writer()(run_dir, trainer.step) if plan.tensorboard else None)
     live = Live(Group(progress, monitor), console=console) if progress else contextlib.nullcontext()
     if plain_lines:
-        console.print(f"{title}: {'resumed at step ' + format(trainer.step, ',') + ', ' if resume else ''}"
+        console.print(f"{plan.title}: {'resumed at step ' + format(trainer.step, ',') + ', ' if state else ''}"
                       f"{config.steps:,} steps; run folder {run_dir}", markup=False, highlight=False, soft_wrap=True)
 
     def stop() -> bool:  # asked at every step
         monitor.tick()
         return bool(interrupted)
 
-    start, start_step = time.perf_counter(), trainer.step
+    start = time.perf_counter()
     try:
         with live:
             final = trainer.run(monitor, stop=stop)
@@ -714,26 +770,32 @@ def train(
         raise typer.Exit(1)
     finally:
         monitor.close()
-    wall_s = time.perf_counter() - start  # this part; monitor.wall_s() counts the parts before a resume too
-    if keep_checkpoint:
+    return final, monitor, time.perf_counter() - start
+
+
+def write_results(run_dir: Path, plan: RunPlan, trainer: man.Trainer, monitor: Monitor, final: man.Evaluation,
+                  part_s: float):
+    """The files of a finished run (checkpoint.pt or not, model.pt, summary.json, curve.png),
+    every one before the summary table is printed: a reader of stdout who went away costs none."""
+    if plan.keep_checkpoint:
         save_checkpoint(run_dir, trainer, monitor)  # so that --resume --steps can go on from the end
     else:
         (run_dir / "checkpoint.pt").unlink(missing_ok=True)
-
     save_torch(trainer.agent.state_dict(), run_dir / "model.pt")
+    steps_done = trainer.step - (plan.state["step"] if plan.state else 0)  # in this part
     summary = {"success_rate": final.success_rate, "mean_return": final.mean_return,
                "eval_episodes": final.episodes, "steps": trainer.step, "episodes": trainer.episode,
                "best_step": monitor.best.step, "best_mean_return": monitor.best.mean_return,
-               "wall_s": round(monitor.wall_s(), 2), **({"wall_s_resumed": round(wall_s, 2)} if resume else {}),
-               "steps_per_s": round((trainer.step - start_step) / wall_s, 1),
+               "wall_s": round(monitor.wall_s(), 2), **({"wall_s_resumed": round(part_s, 2)} if plan.state else {}),
+               "steps_per_s": round(steps_done / part_s, 1),
                "device": str(trainer.agent.device), **final.metrics}
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    plot(run_dir, monitor.episodes, monitor.evaluations, title, names, clipped)
-    console.print(summary_table(f"{title}: summary", {
-        **evaluation_rows(final, config.eval_epsilon),
+    plot(run_dir, monitor.episodes, monitor.evaluations, plan.title, monitor.names, monitor.clipped)
+    console.print(summary_table(f"{plan.title}: summary", {
+        **evaluation_rows(final, trainer.config.eval_epsilon),
         "steps": f"{trainer.step:,} ({trainer.episode:,} episodes)",
-        "wall time": f"{wall_s:.1f} s",
-        "steps/s": f"{(trainer.step - start_step) / wall_s:,.0f}",
+        "wall time": f"{part_s:.1f} s",
+        "steps/s": f"{steps_done / part_s:,.0f}",
         "run folder": str(run_dir),
     }))
 

@@ -1,21 +1,29 @@
-"""Multi-Action Networks (MAN) learning: the algorithm, and nothing else.
+"""Multi-Action Networks (MAN) learning: the algorithm, then the engineering it runs on.
 
 Wang, Bartsch, Barati Farimani, "MAN: Multi-Action Networks Learning" (CMU). An action of
 N sub-actions, a = (a^1, ..., a^n) in A^1 x ... x A^n (Definition 1), is chosen one sub-action
 after another. Sub-action k has its own value function Q^k(u^k, a^k) over the *enriched state*
 u^k = (s, a^1, ..., a^{k-1}) (Definition 2), and every Q^k learns by temporal differences from
-Q^j, j = 1 + (k mod n) (Eq. update_final).
+Q^j, j = 1 + (k mod n) (Eq. (7)).
 
-The file reads from the small parts to the whole:
+The file follows Section IV of the paper, then one appendix:
 
-1. the action factorisation: the mixed-radix index that the flat baselines act in;
+1. the factorisation and the enriched state (Definitions 1 and 2);
 2. the targets, as pure functions with the paper's equations (DQN, Double DQN, MAN, chain);
 3. tabular Multi-Action Q-learning (Section IV-A) and flat Q-learning;
-4. the deep agent (Section IV-B, Algorithm 1): MAN, DQN and Double DQN on one code path;
-5. the replay buffer, the configuration and the one training loop.
+4. deep MAN (Section IV-B, Algorithm 1): the networks (a plain reference version to read),
+   the greedy chain, the targets, the loss and the target update, with DQN, Double DQN and
+   the ``branch`` ablation on the same code path;
+5. the replay buffer and the one training loop.
 
-No printing, no files, no argument parsing: ``cli.py`` owns those. Equation names are the
-labels of the paper's LaTeX source (``update_final``, ``q_update_final``, ...).
+Everything after the banner "Engineering, not in the paper" is what makes it run fast and
+safely: the stacked networks and the Atari CNN, action masks, the frame replay buffer, the
+memory checks, the settings and presets, events, evaluation and ``train()``. A reader who
+stops at the banner has read all of MAN.
+
+Equations are numbered as the paper prints them, with the label of its LaTeX source beside
+them: Eq. (3) ``update_I_new``, Eq. (6) ``q_update_final``, Eq. (7) ``update_final``, Eq. (8)
+the loss of Section IV-B. No printing, no files, no argument parsing: ``cli.py`` owns those.
 """
 
 from __future__ import annotations
@@ -40,10 +48,17 @@ AGENTS = ("man", "dqn", "ddqn", "branch")
 TARGETS = ("paper", "code", "chain")
 LOSSES = ("huber", "mse")
 EXPLORATIONS = ("sub", "joint")
+CHOICES = {"agent": AGENTS, "target": TARGETS, "loss": LOSSES, "explore": EXPLORATIONS}
+
+
+def check_choice(name, value):
+    """Raise ValueError unless ``value`` is one of the choices of setting ``name`` (CHOICES)."""
+    if value not in CHOICES[name]:
+        raise ValueError(f"{name} must be one of {', '.join(CHOICES[name])}, not {value!r}")
 
 
 # ---------------------------------------------------------------------------------------------
-# 1. The action factorisation (Definition 1)
+# 1. The factorisation and the enriched state (Definitions 1 and 2)
 # ---------------------------------------------------------------------------------------------
 
 
@@ -73,15 +88,17 @@ def split_index(index, nvec):
     return np.stack(digits[::-1], axis=-1)
 
 
-def joint_mask(masks):
-    """Valid joint actions from per-sub-action masks: ``a`` is valid when every ``a^k`` is.
+def enrich(s, a, k, nvec):
+    """The enriched state ``u^k = (s, a^1, ..., a^{k-1})`` (Definition 2 (4)) as a network input:
+    s followed by the one-hot codes of the k earlier sub-actions (k counted from 0).
 
-    ``masks``: n tensors (B, K^k) bool. Returns (B, prod K^k) bool, in :func:`flat_index` order.
+    One-hot codes, not the raw integers: the authors' code feeds them as -1/0/1 in training but
+    as 0/1/2 when acting, so its nets see two different inputs for one enriched state.
+    ``s``: (B, D) float; ``a``: (B, n) long, of which only ``a[:, :k]`` is read.
+    Returns (B, D + K^1 + ... + K^k).
     """
-    joint = masks[0]
-    for mask_k in masks[1:]:
-        joint = (joint[:, :, None] & mask_k[:, None, :]).flatten(1)  # (B, K^1...K^k)
-    return joint
+    codes = [F.one_hot(a[:, i], K).to(s.dtype) for i, K in enumerate(nvec[:k])]
+    return torch.cat([s, *codes], dim=-1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -91,7 +108,6 @@ def joint_mask(masks):
 # (B,) (or () for one tabular transition); values have that shape plus one axis for the level
 # k. Only ``terminated`` cuts the bootstrap: a time-limit truncation bootstraps as usual (easy
 # to overlook; the authors' code treats the time limit as terminal).
-
 
 def double_q(q_online, q_target):
     """Double-DQN evaluation (van Hasselt et al. 2016): ``Q(s, argmax_a Q(s, a; θ); θ⁻)``.
@@ -125,7 +141,7 @@ def next_level(n):
 
 
 def man_target(r, terminated, gamma, v_next):
-    r"""The MAN target of every level k at once (Eq. update_final; the loss of Section IV-B):
+    r"""The MAN target of every level k at once (Eq. (7) ``update_final``; the loss, Eq. (8)):
 
     .. math::
         y^k = r_t + \gamma (1 - D_t) \max_{a^j} Q^j(u^j_{t+1}, a^j), \qquad j = 1 + (k \bmod n)
@@ -146,10 +162,10 @@ def chain_target(r, terminated, gamma, v_now, v1_next):
 
     .. math::
         y^k &= \max_{a^{k+1}} Q^{k+1}(u^{k+1}_t, a^{k+1}) \qquad k < n \quad \text{(Definition 3)} \\
-        y^n &= r_t + \gamma (1 - D_t) \max_{a^1} Q^1(s_{t+1}, a^1) \quad \text{(Eq. q\_update\_final)}
+        y^n &= r_t + \gamma (1 - D_t) \max_{a^1} Q^1(s_{t+1}, a^1) \quad \text{(Eq. (6))}
 
     Levels k < n look at the same time step, with no reward and no discount; only Q^n
-    bootstraps. This is Q-learning on the sequentialised MDP, so it keeps Q-learning's
+    bootstraps (Eq. (6), ``q_update_final``). This is Q-learning on the sequentialised MDP, so it keeps Q-learning's
     convergence guarantee (and the chain rule, Lemma 2, holds at its fixed point).
     ``v_now[..., k]``: :math:`\max Q^k(u^k_t, \cdot)` with the transition's own prefix
     :math:`a^{1:k-1}_t` (entry 0 is not used); ``v1_next``: :math:`\max Q^1(s_{t+1}, \cdot)`.
@@ -182,7 +198,7 @@ def branch_target(r, terminated, gamma, v_next):
 
 
 class TabularMAQ:
-    """Tabular Multi-Action Q-learning (Section IV-A, Eq. update_final).
+    """Tabular Multi-Action Q-learning (Section IV-A, Eq. (7) ``update_final``).
 
     One table per sub-action: ``Q^k[u^k]`` holds the values of ``a^k`` at the enriched state
     ``u^k = (s, a^1, ..., a^{k-1})``; unseen entries are 0. ``sub_actions`` are the sizes
@@ -192,8 +208,7 @@ class TabularMAQ:
     """
 
     def __init__(self, sub_actions, alpha=0.1, gamma=0.99, epsilon=0.1, target="paper", seed=0):
-        if target not in TARGETS:
-            raise ValueError(f"unknown target {target!r}; choose one of {', '.join(TARGETS)}")
+        check_choice("target", target)
         self.nvec = tuple(int(K) for K in sub_actions)
         self.n = len(self.nvec)
         self.alpha, self.gamma, self.epsilon, self.target = alpha, gamma, epsilon, target
@@ -225,25 +240,34 @@ class TabularMAQ:
         return np.array([self.q(state, prefix[:k]).max() for k in range(self.n)])
 
     def targets(self, state, action, reward, next_state, terminated) -> np.ndarray:
-        """The n targets ``y^k`` of one transition, from the tables as they are now: (n,)."""
-        r, d = np.asarray(float(reward)), np.asarray(float(terminated))
+        """The n targets ``y^k`` of one transition, from the tables as they are now: (n,).
+
+        ``y^k = r_t + γ (1 − D_t) max_{a^j} Q^j(u^j_{t+1}, a^j)``, j = 1 + (k mod n) (Eq. (7));
+        the readings differ in the prefix that ``u^j_{t+1}`` carries (``chain``: Definition 3
+        within the step, :func:`chain_target`)."""
+        r, d = float(reward), float(terminated)
         if self.target == "chain":
-            return chain_target(r, d, self.gamma, self.values(state, action), self.q(next_state).max())
+            return chain_target(np.asarray(r), np.asarray(d), self.gamma, self.values(state, action),
+                                self.q(next_state).max())
         if self.target == "paper":  # u^j_{t+1} carries the greedy chain A^{1:j-1} at s_{t+1}
-            prefix = TabularMAQ.act(self, next_state, explore=False)  # this class's chain, also in TabularQ
+            prefix = self.act(next_state, explore=False)
         else:  # "code": u^j_{t+1} carries the transition's own a^{1:j-1}_t
             prefix = action
-        return man_target(r, d, self.gamma, self.values(next_state, prefix))
+        y = np.zeros(self.n)
+        for k in range(self.n):
+            j = (k + 1) % self.n  # j = 1 + (k mod n), counted from 0
+            y[k] = r + self.gamma * (1 - d) * self.q(next_state, prefix[:j]).max()  # max_{a^j} Q^j(u^j_{t+1}, a^j)
+        return y
 
     def update(self, state, action, reward, next_state, terminated) -> None:
-        """``Q^k(u^k_t, a^k_t) += α [y^k − Q^k(u^k_t, a^k_t)]`` for k = 1..n (Eq. update_final).
-
-        All n targets are computed before any table changes.
+        """Eq. (7) ``update_final`` for k = 1..n:
+        ``Q^k(u^k_t, a^k_t) := (1 − α) Q^k(u^k_t, a^k_t) + α y^k``, written as
+        ``Q^k += α [y^k − Q^k]``. All n targets are computed before any table changes.
         """
         action = tuple(int(a_k) for a_k in action)
         y = self.targets(state, action, reward, next_state, terminated)
         for k in range(self.n):
-            Q_k = self.tables[k].setdefault(self.key(state, action[:k]), np.zeros(self.nvec[k]))
+            Q_k = self.tables[k].setdefault(self.key(state, action[:k]), np.zeros(self.nvec[k]))  # row u^k_t
             Q_k[action[k]] += self.alpha * (y[k] - Q_k[action[k]])
 
 
@@ -268,29 +292,488 @@ class TabularBranch(TabularMAQ):
         return branch_target(r, d, self.gamma, v_next).numpy()
 
 
-class TabularQ(TabularMAQ):
-    """Flat tabular Q-learning over the joint action ``A^1 x ... x A^n``: the baseline.
+class TabularQ:
+    """Flat tabular Q-learning (Watkins) over the joint action ``A^1 x ... x A^n``: the baseline.
 
-    It is :class:`TabularMAQ` with a single sub-action of size ``prod(K^k)``, for which every
-    reading of the MAN target is Watkins' Q-learning target ``r + γ max_a Q(s', a)``. It takes
-    and returns sub-action tuples like :class:`TabularMAQ`; :meth:`q` is over the flat index.
+    One table ``Q[s]`` over the ``prod(K^k)`` joint actions in :func:`flat_index` order; unseen
+    entries are 0, ties in the greedy choice go to the lowest index. It takes and returns
+    sub-action tuples, as :class:`TabularMAQ` does.
     """
 
     def __init__(self, sub_actions, alpha=0.1, gamma=0.99, epsilon=0.1, seed=0):
-        self.joint_nvec = tuple(int(K) for K in sub_actions)
-        super().__init__((math.prod(self.joint_nvec),), alpha, gamma, epsilon, "paper", seed)
+        self.nvec = tuple(int(K) for K in sub_actions)
+        self.K = math.prod(self.nvec)
+        self.alpha, self.gamma, self.epsilon = alpha, gamma, epsilon
+        self.rng = np.random.default_rng(seed)
+        self.table = {}  # s -> values over the joint actions
+
+    def q(self, state) -> np.ndarray:
+        """Values of ``Q(state, ·)`` over the flat index; zeros where unseen."""
+        values = self.table.get(state)
+        return np.zeros(self.K) if values is None else values.copy()
 
     def act(self, state, explore=True) -> tuple[int, ...]:
-        (index,) = super().act(state, explore)
-        return tuple(int(a_k) for a_k in split_index(index, self.joint_nvec))
+        """ε-greedy over the joint actions."""
+        if explore and self.rng.random() < self.epsilon:
+            index = int(self.rng.integers(self.K))
+        else:
+            index = int(np.argmax(self.q(state)))
+        return tuple(int(a_k) for a_k in split_index(index, self.nvec))
 
     def update(self, state, action, reward, next_state, terminated) -> None:
-        index = int(flat_index(np.asarray(action), self.joint_nvec))
-        super().update(state, (index,), reward, next_state, terminated)
+        """``Q(s, a) += α [r + γ (1 − D) max_a' Q(s', a') − Q(s, a)]``."""
+        index = int(flat_index(np.asarray(action), self.nvec))
+        y = float(reward) + self.gamma * (1 - float(terminated)) * self.q(next_state).max()
+        Q = self.table.setdefault(state, np.zeros(self.K))
+        Q[index] += self.alpha * (y - Q[index])
 
 
 # ---------------------------------------------------------------------------------------------
-# 4. The deep agent (Section IV-B, Algorithm 1)
+# 4. Deep MAN (Section IV-B, Algorithm 1)
+# ---------------------------------------------------------------------------------------------
+
+
+def mlp(widths):
+    """Linear layers of these widths with a ReLU between each two: one plain head."""
+    layers = []
+    for w_in, w_out in zip(widths[:-1], widths[1:]):
+        layers += [nn.Linear(w_in, w_out), nn.ReLU()]
+    return nn.Sequential(*layers[:-1])  # no ReLU after the output layer
+
+
+class ReferenceQNetworks(nn.Module):
+    """``Q^1, ..., Q^n`` as n plain MLPs, ``Q^k(u^k, ·) = mlp^k(enrich(s, a, k))``: the networks
+    to read, for flat observations. The agent runs :class:`QNetworks`, which computes exactly
+    these functions with all n heads in one batched call (tested equal: outputs and gradients,
+    the greedy chain and the targets); it is the fast path (README, *Speed*).
+    """
+
+    def __init__(self, obs_dim, nvec, hidden):
+        super().__init__()
+        self.nvec = tuple(int(K) for K in nvec)
+        self.heads = nn.ModuleList(mlp([obs_dim + sum(self.nvec[:k]), *hidden, K]) for k, K in enumerate(self.nvec))
+
+    def forward(self, k, s, a):
+        """``Q^k(u^k, ·)``, u^k = (s, a^1..a^{k-1}), k counted from 0: (B, D), (B, n) -> (B, K^k)."""
+        return self.heads[k](enrich(s, a, k, self.nvec))
+
+
+@torch.no_grad()
+def greedy_chain(q, s):
+    """The greedy chain ``A^k = argmax_a Q^k((s, A^1, ..., A^{k-1}), a)``, k = 1..n, one
+    sub-action after another (Algorithm 1's argmax line). ``q``: :class:`ReferenceQNetworks`;
+    ``s``: (B, D). Returns (B, n) long. (The agent's fast twin: :meth:`Agent.chain`.)"""
+    A = torch.zeros((s.shape[0], len(q.nvec)), dtype=torch.long)
+    for k in range(len(q.nvec)):
+        A[:, k] = q(k, s, A).argmax(dim=-1)  # u^k reads A^1..A^{k-1} only
+    return A
+
+
+@torch.no_grad()
+def reference_man_target(q_online, q_target, r, s_next, terminated, gamma):
+    """Algorithm 1's target line for every level k, the ``paper`` reading:
+    ``y^k = r + γ (1 − D) Q^j(u^j_{t+1}, A^j_next; θ⁻)``, j = 1 + (k mod n), where the online
+    nets choose the greedy chain ``A_next`` at s_{t+1} and the target nets evaluate it.
+    Returns (B, n). (The agent's fast twin: :meth:`Agent.targets`.)"""
+    A_next = greedy_chain(q_online, s_next)  # (B, n): the online nets select
+    v_next = torch.stack([q_target(j, s_next, A_next).gather(-1, A_next[:, j, None]).squeeze(-1)
+                          for j in range(len(q_target.nvec))], dim=-1)  # (B, n): the target nets evaluate
+    return man_target(r, terminated, gamma, v_next)  # r + γ (1 − D) v_next[:, j]
+
+
+class Agent:
+    """MAN, DQN, Double DQN and Action Branching as one agent: they differ in the heads and
+    the target only.
+
+    - ``man``: n networks, ``Q^k`` over ``u^k`` with ``K^k`` outputs; the target is chosen by
+      ``target`` (``paper``, ``code``, ``chain``), each level evaluated Double-DQN style.
+    - ``dqn`` / ``ddqn``: one network over the flat product action (``prod(K^k)`` outputs,
+      mixed-radix index); target :func:`dqn_target` / :func:`ddqn_target`.
+    - ``branch``: the ablation of the enriched state (BDQ, Tavakoli et al. 2018, without its
+      dueling head): n heads with ``K^k`` outputs over ``φ(s)`` alone, on one shared torso;
+      target :func:`branch_target`.
+
+    MAN with one sub-action is Double DQN exactly (tested). The networks are :class:`QNetworks`,
+    the fast equivalent of :class:`ReferenceQNetworks`. ``act(obs, explore)`` is ε-greedy
+    with ``self.epsilon``, which the training loop schedules: per sub-action (``explore="sub"``,
+    Algorithm 1) or once per joint action (``"joint"``, as DQN explores). ``obs_dim`` is the
+    length of a flat observation, or the (C, H, W) shape of a stack of frames (Nature CNN
+    torsos, see :class:`QNetworks`). Where the env gives action masks, acting and every greedy
+    max of the targets run over the valid actions only.
+    """
+
+    def __init__(self, obs_dim, nvec, agent="man", target="paper", hidden=(128, 128), lr=1e-3,
+                 gamma=0.99, tau=0.005, target_update_every=0, loss="huber", device="cpu", seed=0,
+                 shared_torso=False, adam_eps=1e-8, explore="sub"):
+        for name, value in (("agent", agent), ("target", target), ("loss", loss), ("explore", explore)):
+            check_choice(name, value)
+        self.kind, self.target, self.loss, self.explore = agent, target, loss, explore
+        self.factored = agent in ("man", "branch")  # a head per sub-action, not one flat head
+        self.env_nvec = tuple(int(K) for K in nvec)
+        self.nvec = self.env_nvec if self.factored else (math.prod(self.env_nvec),)
+        self.n = len(self.nvec)
+        if not self.factored:
+            check_flat_head(self.nvec[0], hidden[-1], memory_bytes(device))
+        self.gamma, self.tau, self.target_update_every = gamma, tau, target_update_every
+        self.device = torch.device(device)
+        branch = agent == "branch"
+        with torch.random.fork_rng(devices=[]):  # the one seeding point of the weights
+            torch.manual_seed(seed)
+            self.q_online = QNetworks(obs_dim, self.nvec, hidden, shared_torso or branch,
+                                      enriched=not branch).to(self.device)
+        self.q_target = copy.deepcopy(self.q_online).requires_grad_(False)
+        # fused Adam: one kernel for all parameters (README, *Speed*)
+        self.optimizer = torch.optim.Adam(self.q_online.parameters(), lr=lr, eps=adam_eps, fused=True)
+        self.rng = np.random.default_rng(seed)  # exploration
+        self.epsilon = 1.0
+        self.updates = 0
+
+    # -- acting: Algorithm 1, lines 5-7 -------------------------------------------------------
+
+    @torch.no_grad()
+    def chain(self, s, choose, valid=None):
+        """The sub-actions one after another (Algorithm 1, lines 5-7): ``a^k = choose(k, q_k)``
+        with ``q_k = Q^k(u^k, ·; θ)`` at ``u^k = (s, a^1, ..., a^{k-1})`` (Definition 2), -inf
+        at the actions that ``valid`` (from :meth:`valid`) rules out. Acting (ε-greedy) and the
+        targets (the greedy chain) both choose here. ``s``: (B, *obs_shape); ``choose`` returns
+        (B,) long or an int. Returns (B, n) long."""
+        net, B = self.q_online, s.shape[0]
+        phi = net.encode(s)  # (n, B, F)
+        u = torch.zeros((B, net.width), device=s.device)  # φ^k(s), then the codes of a^1..a^{k-1}
+        a = torch.zeros((B, self.n), dtype=torch.long, device=s.device)
+        rows = torch.arange(B, device=s.device)
+        for k in range(self.n):
+            u[:, : net.features] = phi[k]
+            a[:, k] = choose(k, masked(net.level(k, u), None if valid is None else valid[k]))  # q_k: (B, K^k)
+            if k < self.n - 1 and net.enriched:
+                u[rows, net.offsets[k] + a[:, k]] = 1.0  # u^{k+1} = (u^k, a^k)
+        return a
+
+    def greedy(self, s, valid=None):
+        """The greedy chain of the online nets, ``A^k = argmax Q^k((s, A^{1:k-1}); θ^k)``
+        (Algorithm 1, the argmax line): (B, *obs_shape) -> (B, n) long."""
+        return self.chain(s, lambda k, q_k: q_k.argmax(dim=-1), valid)
+
+    @torch.no_grad()
+    def act(self, obs, explore=True, mask=None) -> np.ndarray:
+        """Choose ``a^1, ..., a^n`` one after another, ε-greedily per sub-action or per joint
+        action (``self.explore``); returns the env action (sub-actions, whatever head the
+        agent has). ``mask``: the valid sub-actions, :func:`env_mask` of the env's info, or None."""
+        s = torch.as_tensor(np.asarray(obs), device=self.device)[None]  # (1, *obs_shape)
+        valid = None if mask is None else self.valid(torch.as_tensor(mask, device=self.device)[None])
+        # "joint": one draw for the whole action; "sub": one per sub-action (the same for DQN)
+        joint = explore and self.explore == "joint" and self.rng.random() < self.epsilon
+
+        def choose(k, q_k):  # ε-greedy π^k(u^k)
+            if joint or explore and self.explore == "sub" and self.rng.random() < self.epsilon:
+                if valid is None:
+                    return int(self.rng.integers(self.nvec[k]))
+                return int(self.rng.choice(np.flatnonzero(valid[k, 0, : self.nvec[k]].cpu().numpy())))  # a valid one
+            return q_k.argmax(dim=-1)
+
+        a = self.chain(s, choose, valid)[0].cpu().numpy()  # (n,)
+        return a if self.factored else split_index(int(a[0]), self.env_nvec)
+
+    # -- the targets: Algorithm 1's y^k line ------------------------------------------------------
+
+    @torch.no_grad()
+    def targets(self, s, a, r, s_next, terminated, mask=None, mask_next=None):
+        """``y^k`` for every level: (B, n). ``a`` are the head's actions (flat for DQN);
+        ``mask``, ``mask_next``: the env's masks of s and s' (see :class:`Batch`), or None."""
+        valid_next = self.valid(mask_next)
+        if self.kind == "man":
+            return self.man_targets(s, a, r, s_next, terminated, mask, valid_next)
+        if self.kind == "branch":  # the heads ignore the prefix: the greedy chain is each head's argmax
+            return branch_target(r, terminated, self.gamma, self.greedy_values(s_next, valid_next))
+        valid_flat = None if valid_next is None else valid_next[0]  # one flat head
+        q_next_target = self.q_target(self.q_target.encode(s_next))[0]  # (B, K)
+        if self.kind == "dqn":
+            return dqn_target(r, terminated, self.gamma, masked(q_next_target, valid_flat))[:, None]
+        q_next_online = masked(self.q_online(self.q_online.encode(s_next))[0], valid_flat)  # (B, K)
+        return ddqn_target(r, terminated, self.gamma, q_next_online, q_next_target)[:, None]
+
+    def man_targets(self, s, a, r, s_next, terminated, mask, valid_next):
+        """``y^k = r_t + γ (1 − D_t) Q^j(u^j_{t+1}, A^j; θ⁻)``, j = 1 + (k mod n) (Algorithm 1,
+        Eq. (7)), each level's value evaluated Double-DQN style; the readings differ in the
+        prefix that ``u^j_{t+1}`` carries."""
+        if self.target == "paper":  # the greedy chain A_next at s_{t+1}
+            return man_target(r, terminated, self.gamma, self.greedy_values(s_next, valid_next))
+        if self.target == "code":  # the transition's own a^{1:j-1}_t
+            return man_target(r, terminated, self.gamma, self.prefix_values(s_next, a, valid_next))
+        # "chain": Definition 3 within the step, Eq. (6) across it
+        v1_next = self.prefix_values(s_next, a, valid_next)[:, 0]  # u^1_{t+1} = s_{t+1}: no prefix
+        return chain_target(r, terminated, self.gamma, self.prefix_values(s, a, self.valid(mask)), v1_next)
+
+    def greedy_values(self, s, valid=None):
+        """``v[:, k] = Q^k(u^k, A^k; θ⁻^k)`` along the greedy chain ``A`` of the online nets:
+        the online nets select, the target nets evaluate. (B, *obs_shape) -> (B, n)."""
+        A = self.greedy(s, valid)  # (B, n)
+        q = self.q_target(self.q_target.enrich(s, A))  # (n, B, max K)
+        return q.gather(-1, A.T[..., None]).squeeze(-1).T  # (B, n)
+
+    def prefix_values(self, s, prefix, valid=None):
+        """``v[:, k] = Q^k(u^k, A^k; θ⁻^k)`` with ``u^k`` carrying ``prefix[:, :k-1]`` and
+        ``A^k = argmax Q^k(u^k, ·; θ^k)`` over the valid actions (:func:`double_q`). (B, n)."""
+        q_online = masked(self.q_online(self.q_online.enrich(s, prefix)), valid)  # (n, B, max K)
+        return double_q(q_online, self.q_target(self.q_target.enrich(s, prefix))).T  # (B, n)
+
+    # -- learning ----------------------------------------------------------------------------
+
+    def update(self, batch: Batch) -> float:
+        """One gradient step on the loss of Section IV-B (Eq. (8)) for all n networks; returns it.
+
+        ``L = sum_k E[(y^k − Q^k(u^k_t, a^k_t))^2]``: networks with torsos of their own share
+        no parameters, so the sum gives each ``θ^k`` the gradient of its own loss (Algorithm 1
+        accumulates Δ^k per k); a shared torso gets the sum of the n gradients.
+        """
+        s, a_env, r, s_next, terminated, mask, mask_next = (
+            None if x is None else torch.as_tensor(x, device=self.device) for x in batch)
+        a = a_env if self.factored else flat_index(a_env, self.env_nvec)[:, None]  # (B, n)
+        y = self.targets(s, a, r, s_next, terminated, mask, mask_next)  # (B, n)
+        q = self.q_online(self.q_online.enrich(s, a))  # (n, B, max K)
+        q_taken = q.gather(-1, a.T[..., None]).squeeze(-1).T  # (B, n): Q^k(u^k_t, a^k_t)
+        td_loss = F.smooth_l1_loss if self.loss == "huber" else F.mse_loss
+        loss = td_loss(q_taken, y, reduction="none").mean(dim=0).sum()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.updates += 1
+        self.update_target()
+        return loss.item()
+
+    @torch.no_grad()
+    def update_target(self):
+        """θ⁻ ← τ θ + (1 − τ) θ⁻ after every update, or θ⁻ ← θ every C updates when
+        ``target_update_every = C > 0`` (Algorithm 1, last lines)."""
+        if self.target_update_every > 0:
+            if self.updates % self.target_update_every == 0:
+                self.q_target.load_state_dict(self.q_online.state_dict())
+            return
+        for theta_target, theta in zip(self.q_target.parameters(), self.q_online.parameters()):
+            theta_target.lerp_(theta, self.tau)  # θ⁻ + τ (θ − θ⁻)
+
+    # -- engineering: action masks and saved state ---------------------------------------------
+
+    def valid(self, mask):
+        """The valid outputs of each head from the env's mask of sub-actions (see
+        :class:`Batch`): (B, K^1 + ... + K^n) bool -> (n, B, max K) bool; None stays None."""
+        if mask is None:
+            return None
+        per_sub_action = torch.split(mask, self.env_nvec, dim=-1)  # n x (B, K^k)
+        heads = per_sub_action if self.factored else [joint_mask(per_sub_action)]
+        valid = torch.zeros((self.n, mask.shape[0], max(self.nvec)), dtype=torch.bool, device=mask.device)
+        for k, valid_k in enumerate(heads):
+            valid[k, :, : valid_k.shape[-1]] = valid_k
+        return valid
+
+    def state_dict(self):
+        """The weights: what ``model.pt`` holds."""
+        return {"online": self.q_online.state_dict(), "target": self.q_target.state_dict()}
+
+    def training_state(self) -> dict:
+        """The weights and everything else that learning changes: optimiser, RNG, counters."""
+        return {**self.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "rng": self.rng.bit_generator.state, "updates": self.updates, "epsilon": self.epsilon}
+
+    def load_training_state(self, state):
+        self.load_state_dict(state)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.rng.bit_generator.state = state["rng"]
+        self.updates, self.epsilon = state["updates"], state["epsilon"]
+
+    def load_state_dict(self, state):
+        self.q_online.load_state_dict(state["online"])
+        self.q_target.load_state_dict(state["target"])
+
+
+# ---------------------------------------------------------------------------------------------
+# 5. The replay buffer and the training loop
+# ---------------------------------------------------------------------------------------------
+
+
+class Batch(NamedTuple):
+    """A minibatch of transitions ``(s, a, r, s', D)`` (Algorithm 1, line "Store"), and the
+    action masks of s and s' where the env has them (``info["action_mask"]``)."""
+
+    s: np.ndarray  # (B, *obs_shape): float32, or uint8 frames
+    a: np.ndarray  # (B, n) int64: the sub-actions a^1..a^n
+    r: np.ndarray  # (B,) float32
+    s_next: np.ndarray  # (B, *obs_shape)
+    terminated: np.ndarray  # (B,) float32: 1 where s' is terminal (not merely truncated)
+    mask: np.ndarray | None = None  # (B, K^1 + ... + K^n) bool: the valid sub-actions at s
+    mask_next: np.ndarray | None = None  # the same at s'
+
+
+class ReplayBuffer:
+    """Uniform experience replay (Section III-A) in preallocated numpy arrays.
+
+    ``mask_dim > 0`` also keeps the action masks of s and s' (K^1 + ... + K^n bools each), so
+    that the greedy max of a target runs over the actions that were valid at s'.
+    """
+
+    def __init__(self, capacity, obs_dim, n, mask_dim=0):
+        self.fields = ["s", "a", "r", "s_next", "terminated"] + (["mask", "mask_next"] if mask_dim else [])
+        self.s = np.zeros((capacity, obs_dim), np.float32)
+        self.a = np.zeros((capacity, n), np.int64)
+        self.r = np.zeros(capacity, np.float32)
+        self.s_next = np.zeros((capacity, obs_dim), np.float32)
+        self.terminated = np.zeros(capacity, np.float32)
+        if mask_dim:
+            self.mask = np.zeros((capacity, mask_dim), bool)
+            self.mask_next = np.zeros((capacity, mask_dim), bool)
+        self.capacity, self.size, self.pos = capacity, 0, 0
+
+    def add(self, s, a, r, s_next, terminated, mask=None, mask_next=None):
+        i = self.pos
+        self.s[i], self.a[i], self.r[i], self.s_next[i], self.terminated[i] = (
+            np.ravel(s), a, r, np.ravel(s_next), terminated)
+        if "mask" in self.fields:
+            self.mask[i] = mask
+            # a terminal s' may have no valid action at all (the stacking pool is empty); its
+            # value is multiplied by 1 - D = 0 anyway, so store it as all-valid to keep max finite
+            self.mask_next[i] = True if terminated else mask_next
+        self.pos = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, batch_size, rng) -> Batch:
+        i = rng.integers(self.size, size=batch_size)
+        return Batch(*(getattr(self, name)[i] for name in self.fields))
+
+    def state_dict(self) -> dict:
+        """The stored transitions (as tensors) and the write position."""
+        return {"pos": self.pos, "size": self.size,
+                **{name: torch.from_numpy(getattr(self, name)[: self.size].copy()) for name in self.fields}}
+
+    def load_state_dict(self, state):
+        if state["size"] > self.capacity:
+            raise ValueError(f"the checkpoint holds {state['size']} transitions, the buffer only {self.capacity}")
+        for name in self.fields:
+            getattr(self, name)[: state["size"]] = state[name].numpy()
+        self.pos, self.size = state["pos"], state["size"]
+
+
+def linear_schedule(step, start, end, duration):
+    """ε decays linearly from ``start`` to ``end`` over ``duration`` steps, then stays."""
+    if duration == 0:
+        return end
+    return start + (end - start) * min(step / duration, 1.0)
+
+
+class Trainer:
+    """The one training loop for every agent (Algorithm 1): act, store, sample, update.
+
+    ``callback(event)`` receives an :class:`Episode` after every training episode, an
+    :class:`Evaluation` after every evaluation (the last one at the end of the run) and
+    a :class:`Checkpoint` every ``config.checkpoint_every`` steps. ``state_dict()`` and
+    ``load_state_dict()`` save and restore all of a run, so that a resumed run continues
+    exactly as the uninterrupted one would (same episodes, same weights).
+    """
+
+    def __init__(self, env, config: Config, eval_env=None):
+        config.validate()
+        self.env, self.config = env, config
+        self.eval_env = eval_env if eval_env is not None else copy.deepcopy(env)
+        self.agent = make_agent(env, config)
+        obs_shape, nvec = env_spaces(env)
+        self.obs, info = env.reset(seed=config.seed)  # the episode under way
+        self.mask = env_mask(info)  # the valid sub-actions at self.obs; None: every one is
+        self.buffer = make_buffer(config.buffer_size, obs_shape, nvec, masked=self.mask is not None)
+        self.rng = np.random.default_rng(config.seed + 1)  # replay sampling
+        self.step = self.episode = 0
+        self.episode_return, self.episode_length = 0.0, 0
+        self.last_loss = math.nan
+
+    def run(self, callback: Callable | None = None, stop: Callable | None = None) -> Evaluation | None:
+        """Train until ``config.steps`` environment steps; returns the final evaluation.
+
+        ``stop()`` is asked before every step; when it says True the run returns None at once,
+        between two steps, and can go on later from ``state_dict()``. Raises :class:`Diverged`
+        when the loss stops being finite.
+        """
+        c, agent, emit = self.config, self.agent, callback or (lambda event: None)
+        while self.step < c.steps:
+            if stop is not None and stop():
+                return None
+            # the burn-in is uniformly random (ε = 1); the decay starts where learning does
+            agent.epsilon = 1.0 if self.step < c.learning_starts else linear_schedule(
+                self.step - c.learning_starts, c.eps_start, c.eps_end, c.eps_decay_steps)
+            a = agent.act(self.obs, mask=self.mask)
+            obs_next, reward, terminated, truncated, info = self.env.step(env_action(self.env.action_space, a))
+            mask_next = env_mask(info)
+            # obs_next is the true s_{t+1} even at truncation, which bootstraps (only D_t cuts)
+            self.buffer.add(self.obs, a, reward, obs_next, terminated, self.mask, mask_next)
+            self.step += 1
+            self.episode_return += float(reward)
+            self.episode_length += 1
+            if self.step > c.learning_starts and self.step % c.train_every == 0:
+                self.last_loss = agent.update(self.buffer.sample(c.batch_size, self.rng))
+                if not math.isfinite(self.last_loss):
+                    raise Diverged(f"the loss became {self.last_loss} at step {self.step}")
+            self.obs, self.mask = obs_next, mask_next
+            if terminated or truncated:
+                self.episode += 1
+                emit(Episode(self.step, self.episode, self.episode_return, self.episode_length,
+                             bool(info.get("is_success", False)), dict(info.get("episode_metrics", {}))))
+                self.obs, info = self.env.reset()
+                self.mask = env_mask(info)
+                self.episode_return, self.episode_length = 0.0, 0
+            if c.eval_every and self.step % c.eval_every == 0 and self.step < c.steps:
+                emit(self.evaluate())
+            if c.checkpoint_every and self.step % c.checkpoint_every == 0:
+                emit(Checkpoint(self.step))
+        final = self.evaluate()
+        emit(final)
+        return final
+
+    def evaluate(self, episodes: int | None = None) -> Evaluation:
+        c = self.config
+        return evaluate(self.agent, self.eval_env, episodes or c.eval_episodes, c.eval_seed, c.eval_epsilon, self.step)
+
+    def state_dict(self) -> dict:
+        """All of the run, as tensors and plain values (``torch.load(weights_only=True)`` reads
+        it): the agent's training state, the replay buffer, the counters, the episode under way,
+        every RNG, and the training env itself, pickled (its position and its RNG). The
+        evaluation env needs nothing: every evaluation reseeds it."""
+        try:
+            env = pickle.dumps(self.env)
+        except Exception as error:
+            raise ValueError(f"this env cannot be saved in a checkpoint (pickle: {error})") from error
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "env_id": getattr(self.env.spec, "id", None),
+            "step": self.step, "episode": self.episode,
+            "obs": torch.as_tensor(np.asarray(self.obs)),
+            "mask": None if self.mask is None else torch.from_numpy(self.mask),
+            "episode_return": self.episode_return, "episode_length": self.episode_length,
+            "agent": self.agent.training_state(),
+            "buffer": self.buffer.state_dict(),
+            "rng": self.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "env": torch.frombuffer(bytearray(env), dtype=torch.uint8),
+        }
+
+    def load_state_dict(self, state: dict):
+        """Continue from ``state_dict()``; raises ValueError if it is not one of this format."""
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"checkpoint format {state.get('format')!r}, this man reads format {CHECKPOINT_FORMAT}")
+        self.agent.load_training_state(state["agent"])
+        self.buffer.load_state_dict(state["buffer"])
+        self.rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+        self.env = pickle.loads(state["env"].numpy().tobytes())  # a checkpoint is trusted input
+        self.step, self.episode = state["step"], state["episode"]
+        self.obs = state["obs"].numpy()
+        self.mask = None if state["mask"] is None else state["mask"].numpy()
+        self.episode_return, self.episode_length = state["episode_return"], state["episode_length"]
+
+
+# =============================================================================================
+# Engineering, not in the paper: speed, Atari, masks, memory, settings, events, train()
+# =============================================================================================
+
+
+# ---------------------------------------------------------------------------------------------
+# The networks' fast path: stacked heads, the Nature CNN torsos
 # ---------------------------------------------------------------------------------------------
 
 
@@ -356,8 +839,8 @@ class QNetworks(nn.Module):
     input ``u^k`` is zero-padded to one common width (``F + K^1 + ... + K^{n-1}``, F features),
     head k's weights for the padding are zero and, fed only zeros, get zero gradients; outputs
     past ``K^k`` are padding too and read as -inf. Each head starts as PyTorch's default
-    ``nn.Linear`` initialisation for its own true width. (6-D maze, 128-128, this 2-core CPU:
-    one update went from 9.9 ms with six ``nn.Sequential`` to about 3.5 ms.)
+    ``nn.Linear`` initialisation for its own true width. The functions are those of
+    :class:`ReferenceQNetworks` (tested); the speed-up is measured in README, *Speed*.
     """
 
     def __init__(self, obs_dim, nvec, hidden, shared_torso=False, enriched=True):
@@ -404,12 +887,9 @@ class QNetworks(nn.Module):
         return phi.expand(self.n, -1, -1)
 
     def enrich(self, s, a):
-        """``u^k = (φ^k(s), a^1, ..., a^{k-1})`` for every k (Definition 2 (4)): (n, B, width).
-
-        The earlier sub-actions enter as one-hot codes, not as raw integers: the authors' code
-        feeds them as -1/0/1 in training but as 0/1/2 when acting, so its nets see two
-        different inputs for one enriched state. ``s``: (B, *obs_shape); ``a``: (B, n) long.
-        """
+        """``u^k = (φ^k(s), a^1, ..., a^{k-1})`` for every k at once, zero-padded to one width:
+        :func:`enrich` (Definition 2) of each level, stacked. ``s``: (B, *obs_shape); ``a``:
+        (B, n) long. Returns (n, B, width)."""
         phi = self.encode(s)  # (n, B, F)
         if not self.enriched:
             return phi  # u^k = φ(s)
@@ -437,17 +917,9 @@ class QNetworks(nn.Module):
         return h[:, : self.nvec[k]]
 
 
-class Batch(NamedTuple):
-    """A minibatch of transitions ``(s, a, r, s', D)`` (Algorithm 1, line "Store"), and the
-    action masks of s and s' where the env has them (``info["action_mask"]``)."""
-
-    s: np.ndarray  # (B, *obs_shape): float32, or uint8 frames
-    a: np.ndarray  # (B, n) int64: the sub-actions a^1..a^n
-    r: np.ndarray  # (B,) float32
-    s_next: np.ndarray  # (B, *obs_shape)
-    terminated: np.ndarray  # (B,) float32: 1 where s' is terminal (not merely truncated)
-    mask: np.ndarray | None = None  # (B, K^1 + ... + K^n) bool: the valid sub-actions at s
-    mask_next: np.ndarray | None = None  # the same at s'
+# ---------------------------------------------------------------------------------------------
+# Action masks
+# ---------------------------------------------------------------------------------------------
 
 
 def env_mask(info) -> np.ndarray | None:
@@ -457,295 +929,27 @@ def env_mask(info) -> np.ndarray | None:
     return None if mask is None else np.concatenate(mask).astype(bool)
 
 
-def memory_bytes(device="cpu") -> int | None:
-    """The memory of ``device``: the GPU's, or the machine's RAM (None where unknown)."""
-    device = torch.device(device)
-    if device.type == "cuda":
-        return torch.cuda.get_device_properties(device).total_memory
-    try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (AttributeError, ValueError, OSError):
-        return None
+def joint_mask(masks):
+    """Valid joint actions from per-sub-action masks: ``a`` is valid when every ``a^k`` is.
 
-
-def check_flat_head(joint_actions, width, memory):
-    """Raise ValueError, before anything is allocated, if a flat head of ``joint_actions``
-    outputs over ``width`` features cannot be trained in ``memory`` bytes (None: unknown):
-    float32 weights and biases, their gradient, Adam's two moments and the target copy make
-    five copies."""
-    need = 5 * 4 * joint_actions * (width + 1)
-    if memory is not None and need > memory:
-        raise ValueError(f"the flat head would have {joint_actions:,} outputs, {joint_actions * (width + 1):,} "
-                         f"parameters: about {need / 1e9:,.1f} GB to train, more than the {memory / 1e9:,.1f} GB "
-                         "of this machine; MAN and branch have a head per sub-action instead")
-
-
-class Agent:
-    """MAN, DQN, Double DQN and Action Branching as one agent: they differ in the heads and
-    the target only.
-
-    - ``man``: n networks, ``Q^k`` over ``u^k`` with ``K^k`` outputs; the target is chosen by
-      ``target`` (``paper``, ``code``, ``chain``), each level evaluated Double-DQN style.
-    - ``dqn`` / ``ddqn``: one network over the flat product action (``prod(K^k)`` outputs,
-      mixed-radix index); target :func:`dqn_target` / :func:`ddqn_target`.
-    - ``branch``: the ablation of the enriched state (BDQ, Tavakoli et al. 2018, without its
-      dueling head): n heads with ``K^k`` outputs over ``φ(s)`` alone, on one shared torso;
-      target :func:`branch_target`.
-
-    MAN with one sub-action is Double DQN exactly (tested). ``act(obs, explore)`` is ε-greedy
-    with ``self.epsilon``, which the training loop schedules: per sub-action (``explore="sub"``,
-    Algorithm 1) or once per joint action (``"joint"``, as DQN explores). ``obs_dim`` is the
-    length of a flat observation, or the (C, H, W) shape of a stack of frames (Nature CNN
-    torsos, see :class:`QNetworks`). Where the env gives action masks, acting and every greedy
-    max of the targets run over the valid actions only.
+    ``masks``: n tensors (B, K^k) bool. Returns (B, prod K^k) bool, in :func:`flat_index` order.
     """
+    joint = masks[0]
+    for mask_k in masks[1:]:
+        joint = (joint[:, :, None] & mask_k[:, None, :]).flatten(1)  # (B, K^1...K^k)
+    return joint
 
-    def __init__(self, obs_dim, nvec, agent="man", target="paper", hidden=(128, 128), lr=1e-3,
-                 gamma=0.99, tau=0.005, target_update_every=0, loss="huber", device="cpu", seed=0,
-                 shared_torso=False, adam_eps=1e-8, explore="sub"):
-        if agent not in AGENTS:
-            raise ValueError(f"unknown agent {agent!r}; choose one of {', '.join(AGENTS)}")
-        if target not in TARGETS:
-            raise ValueError(f"unknown target {target!r}; choose one of {', '.join(TARGETS)}")
-        if loss not in LOSSES:
-            raise ValueError(f"unknown loss {loss!r}; choose one of {', '.join(LOSSES)}")
-        if explore not in EXPLORATIONS:
-            raise ValueError(f"unknown exploration {explore!r}; choose one of {', '.join(EXPLORATIONS)}")
-        self.kind, self.target, self.loss, self.explore = agent, target, loss, explore
-        self.factored = agent in ("man", "branch")  # a head per sub-action, not one flat head
-        self.env_nvec = tuple(int(K) for K in nvec)
-        self.nvec = self.env_nvec if self.factored else (math.prod(self.env_nvec),)
-        self.n = len(self.nvec)
-        if not self.factored:
-            check_flat_head(self.nvec[0], hidden[-1], memory_bytes(device))
-        self.gamma, self.tau, self.target_update_every = gamma, tau, target_update_every
-        self.device = torch.device(device)
-        branch = agent == "branch"
-        with torch.random.fork_rng(devices=[]):  # the one seeding point of the weights
-            torch.manual_seed(seed)
-            self.q_online = QNetworks(obs_dim, self.nvec, hidden, shared_torso or branch,
-                                      enriched=not branch).to(self.device)
-        self.q_target = copy.deepcopy(self.q_online).requires_grad_(False)
-        # fused Adam: one kernel for all parameters, 2.4x faster than the default on a 2-core CPU
-        self.optimizer = torch.optim.Adam(self.q_online.parameters(), lr=lr, eps=adam_eps, fused=True)
-        self.rng = np.random.default_rng(seed)  # exploration
-        self.epsilon = 1.0
-        self.updates = 0
 
-    def valid(self, mask):
-        """The valid outputs of each head from the env's mask of sub-actions (see
-        :class:`Batch`): (B, K^1 + ... + K^n) bool -> (n, B, max K) bool; None stays None."""
-        if mask is None:
-            return None
-        per_sub_action = torch.split(mask, self.env_nvec, dim=-1)  # n x (B, K^k)
-        heads = per_sub_action if self.factored else [joint_mask(per_sub_action)]
-        valid = torch.zeros((self.n, mask.shape[0], max(self.nvec)), dtype=torch.bool, device=mask.device)
-        for k, valid_k in enumerate(heads):
-            valid[k, :, : valid_k.shape[-1]] = valid_k
-        return valid
-
-    # -- acting ------------------------------------------------------------------------------
-
-    @torch.no_grad()
-    def act(self, obs, explore=True, mask=None) -> np.ndarray:
-        """Choose ``a^1, ..., a^n`` one after another (Algorithm 1, lines 5-7), ε-greedily per
-        sub-action or per joint action (``self.explore``); returns the env action (sub-actions,
-        whatever head the agent has).
-        ``mask``: the valid sub-actions, :func:`env_mask` of the env's info, or None."""
-        net = self.q_online
-        s = torch.as_tensor(np.asarray(obs), device=self.device)[None]  # (1, *obs_shape)
-        valid = None if mask is None else self.valid(torch.as_tensor(mask, device=self.device)[None])
-        phi = None  # (n, 1, F), computed at the first greedy choice: a CNN costs milliseconds
-        u = torch.zeros((1, net.width), device=self.device)  # the codes still empty
-        a = []
-        # "joint": one draw for the whole action; "sub": one per sub-action (the same for DQN)
-        joint = explore and self.explore == "joint" and self.rng.random() < self.epsilon
-        for k, K in enumerate(self.nvec):
-            if joint or explore and self.explore == "sub" and self.rng.random() < self.epsilon:
-                if valid is None:
-                    a.append(int(self.rng.integers(K)))
-                else:  # uniformly among the valid ones
-                    a.append(int(self.rng.choice(np.flatnonzero(valid[k, 0, :K].cpu().numpy()))))
-            else:
-                phi = net.encode(s) if phi is None else phi
-                u[:, : net.features] = phi[k]
-                q_k = net.level(k, u)  # (1, K)
-                if valid is not None:
-                    q_k = q_k.masked_fill(~valid[k, :, :K], -math.inf)
-                a.append(int(q_k.argmax()))
-            if k < self.n - 1 and net.enriched:
-                u[0, net.offsets[k] + a[k]] = 1.0  # u^{k+1} = (u^k, a^k)
-        return np.array(a) if self.factored else split_index(a[0], self.env_nvec)
-
-    @torch.no_grad()
-    def greedy(self, s, valid=None):
-        """The greedy chain of the online nets, ``A^k = argmax Q^k((s, A^{1:k-1}); θ^k)``
-        (Algorithm 1, the argmax line), over the valid actions (``valid`` from :meth:`valid`).
-        ``s``: (B, *obs_shape). Returns (B, n) long."""
-        net, B = self.q_online, s.shape[0]
-        phi = net.encode(s)  # (n, B, F)
-        u = torch.zeros((B, net.width), device=s.device)
-        a = torch.zeros((B, self.n), dtype=torch.long, device=s.device)
-        rows = torch.arange(B, device=s.device)
-        for k, K in enumerate(self.nvec):
-            u[:, : net.features] = phi[k]
-            q_k = net.level(k, u)  # (B, K)
-            if valid is not None:
-                q_k = q_k.masked_fill(~valid[k, :, :K], -math.inf)
-            a[:, k] = q_k.argmax(dim=-1)
-            if k < self.n - 1 and net.enriched:
-                u[rows, net.offsets[k] + a[:, k]] = 1.0  # u^{k+1} = (u^k, A^k)
-        return a
-
-    # -- targets -----------------------------------------------------------------------------
-
-    def values(self, s, prefix=None, valid=None):
-        """Double-DQN value of every level, ``v[:, k] = Q^k(u^k, A^k; θ⁻^k)`` with
-        ``A^k = argmax Q^k(u^k, ·; θ^k)`` over the valid actions (online selects, target
-        evaluates).
-
-        ``u^k`` carries ``prefix[:, :k-1]``; with ``prefix=None`` it carries the greedy chain
-        of the online nets. ``s``: (B, *obs_shape). Returns (B, n).
-        """
-        if prefix is None:
-            prefix = self.greedy(s, valid)  # (B, n): A^1_next, ..., A^n_next
-            q = self.q_target(self.q_target.enrich(s, prefix))  # (n, B, max K)
-            return q.gather(-1, prefix.T[..., None]).squeeze(-1).T  # (B, n)
-        q_online = self.q_online(self.q_online.enrich(s, prefix))  # (n, B, max K)
-        if valid is not None:
-            q_online = q_online.masked_fill(~valid, -math.inf)
-        return double_q(q_online, self.q_target(self.q_target.enrich(s, prefix))).T  # (B, n)
-
-    @torch.no_grad()
-    def targets(self, s, a, r, s_next, terminated, mask=None, mask_next=None):
-        """``y^k`` for every level: (B, n). ``a`` are the head's actions (flat for DQN);
-        ``mask``, ``mask_next``: the env's masks of s and s' (see :class:`Batch`), or None."""
-        valid_next = self.valid(mask_next)
-        if self.kind == "dqn":
-            q_next_target = self.q_target(self.q_target.enrich(s_next, a))[0]  # (B, K)
-            if valid_next is not None:
-                q_next_target = q_next_target.masked_fill(~valid_next[0], -math.inf)
-            return dqn_target(r, terminated, self.gamma, q_next_target)[:, None]
-        if self.kind == "ddqn":
-            q_next_online = self.q_online(self.q_online.enrich(s_next, a))[0]  # (B, K)
-            if valid_next is not None:
-                q_next_online = q_next_online.masked_fill(~valid_next[0], -math.inf)
-            q_next_target = self.q_target(self.q_target.enrich(s_next, a))[0]  # (B, K)
-            return ddqn_target(r, terminated, self.gamma, q_next_online, q_next_target)[:, None]
-        if self.kind == "branch":  # the heads ignore the prefix: the greedy chain is each head's argmax
-            return branch_target(r, terminated, self.gamma, self.values(s_next, None, valid_next))
-        if self.target == "chain":
-            v1_next = self.values(s_next, a, valid_next)[:, 0]  # u^1_{t+1} = s_{t+1}: no prefix
-            return chain_target(r, terminated, self.gamma, self.values(s, a, self.valid(mask)), v1_next)
-        prefix = None if self.target == "paper" else a  # paper: greedy chain; code: own a_t
-        return man_target(r, terminated, self.gamma, self.values(s_next, prefix, valid_next))
-
-    # -- learning ----------------------------------------------------------------------------
-
-    def update(self, batch: Batch) -> float:
-        """One gradient step on the loss of Section IV-B for all n networks; returns the loss.
-
-        ``L = sum_k E[(y^k − Q^k(u^k_t, a^k_t))^2]``: networks with torsos of their own share
-        no parameters, so the sum gives each ``θ^k`` the gradient of its own loss (Algorithm 1
-        accumulates Δ^k per k); a shared torso gets the sum of the n gradients.
-        """
-        s, a_env, r, s_next, terminated, mask, mask_next = (
-            None if x is None else torch.as_tensor(x, device=self.device) for x in batch)
-        a = a_env if self.factored else flat_index(a_env, self.env_nvec)[:, None]  # (B, n)
-        y = self.targets(s, a, r, s_next, terminated, mask, mask_next)  # (B, n)
-        q = self.q_online(self.q_online.enrich(s, a))  # (n, B, max K)
-        q_taken = q.gather(-1, a.T[..., None]).squeeze(-1).T  # (B, n): Q^k(u^k_t, a^k_t)
-        td_loss = F.smooth_l1_loss if self.loss == "huber" else F.mse_loss
-        loss = td_loss(q_taken, y, reduction="none").mean(dim=0).sum()
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizer.step()
-        self.updates += 1
-        self.update_target()
-        return loss.item()
-
-    @torch.no_grad()
-    def update_target(self):
-        """θ⁻ ← τ θ + (1 − τ) θ⁻ after every update, or θ⁻ ← θ every C updates when
-        ``target_update_every = C > 0`` (Algorithm 1, last lines)."""
-        if self.target_update_every > 0:
-            if self.updates % self.target_update_every == 0:
-                self.q_target.load_state_dict(self.q_online.state_dict())
-            return
-        # one call for all tensors: θ⁻ + τ (θ − θ⁻)
-        torch._foreach_lerp_(list(self.q_target.parameters()), list(self.q_online.parameters()), self.tau)
-
-    def state_dict(self):
-        """The weights: what ``model.pt`` holds."""
-        return {"online": self.q_online.state_dict(), "target": self.q_target.state_dict()}
-
-    def training_state(self) -> dict:
-        """The weights and everything else that learning changes: optimiser, RNG, counters."""
-        return {**self.state_dict(), "optimizer": self.optimizer.state_dict(),
-                "rng": self.rng.bit_generator.state, "updates": self.updates, "epsilon": self.epsilon}
-
-    def load_training_state(self, state):
-        self.load_state_dict(state)
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.rng.bit_generator.state = state["rng"]
-        self.updates, self.epsilon = state["updates"], state["epsilon"]
-
-    def load_state_dict(self, state):
-        self.q_online.load_state_dict(state["online"])
-        self.q_target.load_state_dict(state["target"])
+def masked(q, valid):
+    """``q`` at the valid actions and -inf elsewhere, so that no max or argmax picks an invalid
+    one; ``valid`` None: all are valid. ``valid`` may have more columns than ``q`` (the padding
+    of heads with fewer than max K outputs): its first ones count."""
+    return q if valid is None else q.masked_fill(~valid[..., : q.shape[-1]], -math.inf)
 
 
 # ---------------------------------------------------------------------------------------------
-# 5. Replay, configuration and the training loop
+# The frame replay buffer and memory
 # ---------------------------------------------------------------------------------------------
-
-
-class ReplayBuffer:
-    """Uniform experience replay (Section III-A) in preallocated numpy arrays.
-
-    ``mask_dim > 0`` also keeps the action masks of s and s' (K^1 + ... + K^n bools each), so
-    that the greedy max of a target runs over the actions that were valid at s'.
-    """
-
-    def __init__(self, capacity, obs_dim, n, mask_dim=0):
-        self.fields = ["s", "a", "r", "s_next", "terminated"] + (["mask", "mask_next"] if mask_dim else [])
-        self.s = np.zeros((capacity, obs_dim), np.float32)
-        self.a = np.zeros((capacity, n), np.int64)
-        self.r = np.zeros(capacity, np.float32)
-        self.s_next = np.zeros((capacity, obs_dim), np.float32)
-        self.terminated = np.zeros(capacity, np.float32)
-        if mask_dim:
-            self.mask = np.zeros((capacity, mask_dim), bool)
-            self.mask_next = np.zeros((capacity, mask_dim), bool)
-        self.capacity, self.size, self.pos = capacity, 0, 0
-
-    def add(self, s, a, r, s_next, terminated, mask=None, mask_next=None):
-        i = self.pos
-        self.s[i], self.a[i], self.r[i], self.s_next[i], self.terminated[i] = (
-            np.ravel(s), a, r, np.ravel(s_next), terminated)
-        if "mask" in self.fields:
-            self.mask[i] = mask
-            # a terminal s' may have no valid action at all (the stacking pool is empty); its
-            # value is multiplied by 1 - D = 0 anyway, so store it as all-valid to keep max finite
-            self.mask_next[i] = True if terminated else mask_next
-        self.pos = (i + 1) % self.capacity
-        self.size = min(self.size + 1, self.capacity)
-
-    def sample(self, batch_size, rng) -> Batch:
-        i = rng.integers(self.size, size=batch_size)
-        return Batch(*(getattr(self, name)[i] for name in self.fields))
-
-    def state_dict(self) -> dict:
-        """The stored transitions (as tensors) and the write position."""
-        return {"pos": self.pos, "size": self.size,
-                **{name: torch.from_numpy(getattr(self, name)[: self.size].copy()) for name in self.fields}}
-
-    def load_state_dict(self, state):
-        if state["size"] > self.capacity:
-            raise ValueError(f"the checkpoint holds {state['size']} transitions, the buffer only {self.capacity}")
-        for name in self.fields:
-            getattr(self, name)[: state["size"]] = state[name].numpy()
-        self.pos, self.size = state["pos"], state["size"]
 
 
 class FrameReplayBuffer:
@@ -868,6 +1072,49 @@ class FrameReplayBuffer:
         self.last = None if last[0] < 0 else last.copy()
 
 
+def make_buffer(capacity, obs_shape, nvec, masked) -> "ReplayBuffer | FrameReplayBuffer":
+    """The replay buffer for these spaces: frames are stored once each (:class:`FrameReplayBuffer`)."""
+    if len(obs_shape) == 1:
+        return ReplayBuffer(capacity, obs_shape[0], len(nvec), sum(nvec) if masked else 0)
+    if masked:
+        raise ValueError("action masks are not supported with frame observations")
+    return FrameReplayBuffer(capacity, obs_shape, len(nvec))
+
+
+def buffer_bytes(buffer) -> int:
+    """The memory a replay buffer takes once full: the sizes of its arrays. ``np.zeros``
+    allocates lazily, so a buffer just made takes none of it yet."""
+    return sum(array.nbytes for array in vars(buffer).values() if isinstance(array, np.ndarray))
+
+
+def memory_bytes(device="cpu") -> int | None:
+    """The memory of ``device``: the GPU's, or the machine's RAM (None where unknown)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.get_device_properties(device).total_memory
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def check_flat_head(joint_actions, width, memory):
+    """Raise ValueError, before anything is allocated, if a flat head of ``joint_actions``
+    outputs over ``width`` features cannot be trained in ``memory`` bytes (None: unknown):
+    float32 weights and biases, their gradient, Adam's two moments and the target copy make
+    five copies."""
+    need = 5 * 4 * joint_actions * (width + 1)
+    if memory is not None and need > memory:
+        raise ValueError(f"the flat head would have {joint_actions:,} outputs, {joint_actions * (width + 1):,} "
+                         f"parameters: about {need / 1e9:,.1f} GB to train, more than the {memory / 1e9:,.1f} GB "
+                         "of this machine; MAN and branch have a head per sub-action instead")
+
+
+# ---------------------------------------------------------------------------------------------
+# Settings, spaces and presets
+# ---------------------------------------------------------------------------------------------
+
+
 @dataclass
 class Config:
     """Every setting of a run. Defaults follow the paper (Section V-A) except where noted."""
@@ -968,10 +1215,8 @@ class Config:
 
     def validate(self):
         """Raise ValueError naming the first setting that cannot run."""
-        choices = {"agent": AGENTS, "target": TARGETS, "loss": LOSSES, "explore": EXPLORATIONS}
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{name} must be one of {', '.join(allowed)}, not {getattr(self, name)!r}")
+        for name in CHOICES:
+            check_choice(name, getattr(self, name))
         positive = ("steps", "batch_size", "buffer_size", "train_every", "eval_episodes")
         for name in positive:
             if getattr(self, name) < 1:
@@ -1008,13 +1253,6 @@ def resolve_device(device: str) -> str:
     return device
 
 
-def linear_schedule(step, start, end, duration):
-    """ε decays linearly from ``start`` to ``end`` over ``duration`` steps, then stays."""
-    if duration == 0:
-        return end
-    return start + (end - start) * min(step / duration, 1.0)
-
-
 MIN_FRAME = 36  # the smallest height and width that the Nature CNN's three convolutions take
 
 
@@ -1042,30 +1280,21 @@ def env_spaces(env) -> tuple[tuple[int, ...], tuple[int, ...]]:
 def make_agent(env, config: Config) -> Agent:
     """The agent that ``config`` describes, shaped for ``env``'s spaces."""
     obs_shape, nvec = env_spaces(env)
-    return Agent(obs_shape, nvec, config.agent, config.target, config.hidden, config.lr,
-                 config.gamma, config.tau, config.target_update_every, config.loss,
-                 resolve_device(config.device), config.seed, config.shared_torso, config.adam_eps,
-                 config.explore)
-
-
-def make_buffer(capacity, obs_shape, nvec, masked) -> "ReplayBuffer | FrameReplayBuffer":
-    """The replay buffer for these spaces: frames are stored once each (:class:`FrameReplayBuffer`)."""
-    if len(obs_shape) == 1:
-        return ReplayBuffer(capacity, obs_shape[0], len(nvec), sum(nvec) if masked else 0)
-    if masked:
-        raise ValueError("action masks are not supported with frame observations")
-    return FrameReplayBuffer(capacity, obs_shape, len(nvec))
-
-
-def buffer_bytes(buffer) -> int:
-    """The memory a replay buffer takes once full: the sizes of its arrays. ``np.zeros``
-    allocates lazily, so a buffer just made takes none of it yet."""
-    return sum(array.nbytes for array in vars(buffer).values() if isinstance(array, np.ndarray))
+    return Agent(obs_shape, nvec, agent=config.agent, target=config.target, hidden=config.hidden,
+                 lr=config.lr, gamma=config.gamma, tau=config.tau,
+                 target_update_every=config.target_update_every, loss=config.loss,
+                 device=resolve_device(config.device), seed=config.seed,
+                 shared_torso=config.shared_torso, adam_eps=config.adam_eps, explore=config.explore)
 
 
 def env_action(space, a):
     """Sub-actions as the env takes them: an int for a Discrete space, else the array."""
     return int(a[0]) if isinstance(space, gym.spaces.Discrete) else a
+
+
+# ---------------------------------------------------------------------------------------------
+# Events, evaluation and train()
+# ---------------------------------------------------------------------------------------------
 
 
 class Episode(NamedTuple):
@@ -1129,114 +1358,6 @@ def evaluate(agent, env, episodes, seed, epsilon=0.0, step=0, episode_end=None) 
                       {name: float(np.mean(values)) for name, values in metrics.items()})
 
 
-class Trainer:
-    """The one training loop for every agent (Algorithm 1): act, store, sample, update.
-
-    ``callback(event)`` receives an :class:`Episode` after every training episode, an
-    :class:`Evaluation` after every evaluation (the last one at the end of the run) and
-    a :class:`Checkpoint` every ``config.checkpoint_every`` steps. ``state_dict()`` and
-    ``load_state_dict()`` save and restore all of a run, so that a resumed run continues
-    exactly as the uninterrupted one would (same episodes, same weights).
-    """
-
-    def __init__(self, env, config: Config, eval_env=None):
-        config.validate()
-        self.env, self.config = env, config
-        self.eval_env = eval_env if eval_env is not None else copy.deepcopy(env)
-        self.agent = make_agent(env, config)
-        obs_shape, nvec = env_spaces(env)
-        self.obs, info = env.reset(seed=config.seed)  # the episode under way
-        self.mask = env_mask(info)  # the valid sub-actions at self.obs; None: every one is
-        self.buffer = make_buffer(config.buffer_size, obs_shape, nvec, masked=self.mask is not None)
-        self.rng = np.random.default_rng(config.seed + 1)  # replay sampling
-        self.step = self.episode = 0
-        self.episode_return, self.episode_length = 0.0, 0
-        self.last_loss = math.nan
-
-    def run(self, callback: Callable | None = None, stop: Callable | None = None) -> Evaluation | None:
-        """Train until ``config.steps`` environment steps; returns the final evaluation.
-
-        ``stop()`` is asked before every step; when it says True the run returns None at once,
-        between two steps, and can go on later from ``state_dict()``. Raises :class:`Diverged`
-        when the loss stops being finite.
-        """
-        c, agent, emit = self.config, self.agent, callback or (lambda event: None)
-        while self.step < c.steps:
-            if stop is not None and stop():
-                return None
-            # the burn-in is uniformly random (ε = 1); the decay starts where learning does
-            agent.epsilon = 1.0 if self.step < c.learning_starts else linear_schedule(
-                self.step - c.learning_starts, c.eps_start, c.eps_end, c.eps_decay_steps)
-            a = agent.act(self.obs, mask=self.mask)
-            obs_next, reward, terminated, truncated, info = self.env.step(env_action(self.env.action_space, a))
-            mask_next = env_mask(info)
-            # obs_next is the true s_{t+1} even at truncation, which bootstraps (only D_t cuts)
-            self.buffer.add(self.obs, a, reward, obs_next, terminated, self.mask, mask_next)
-            self.step += 1
-            self.episode_return += float(reward)
-            self.episode_length += 1
-            if self.step > c.learning_starts and self.step % c.train_every == 0:
-                self.last_loss = agent.update(self.buffer.sample(c.batch_size, self.rng))
-                if not math.isfinite(self.last_loss):
-                    raise Diverged(f"the loss became {self.last_loss} at step {self.step}")
-            self.obs, self.mask = obs_next, mask_next
-            if terminated or truncated:
-                self.episode += 1
-                emit(Episode(self.step, self.episode, self.episode_return, self.episode_length,
-                             bool(info.get("is_success", False)), dict(info.get("episode_metrics", {}))))
-                self.obs, info = self.env.reset()
-                self.mask = env_mask(info)
-                self.episode_return, self.episode_length = 0.0, 0
-            if c.eval_every and self.step % c.eval_every == 0 and self.step < c.steps:
-                emit(self.evaluate())
-            if c.checkpoint_every and self.step % c.checkpoint_every == 0:
-                emit(Checkpoint(self.step))
-        final = self.evaluate()
-        emit(final)
-        return final
-
-    def evaluate(self, episodes: int | None = None) -> Evaluation:
-        c = self.config
-        return evaluate(self.agent, self.eval_env, episodes or c.eval_episodes, c.eval_seed, c.eval_epsilon, self.step)
-
-    def state_dict(self) -> dict:
-        """All of the run, as tensors and plain values (``torch.load(weights_only=True)`` reads
-        it): the agent's training state, the replay buffer, the counters, the episode under way,
-        every RNG, and the training env itself, pickled (its position and its RNG). The
-        evaluation env needs nothing: every evaluation reseeds it."""
-        try:
-            env = pickle.dumps(self.env)
-        except Exception as error:
-            raise ValueError(f"this env cannot be saved in a checkpoint (pickle: {error})") from error
-        return {
-            "format": CHECKPOINT_FORMAT,
-            "env_id": getattr(self.env.spec, "id", None),
-            "step": self.step, "episode": self.episode,
-            "obs": torch.as_tensor(np.asarray(self.obs)),
-            "mask": None if self.mask is None else torch.from_numpy(self.mask),
-            "episode_return": self.episode_return, "episode_length": self.episode_length,
-            "agent": self.agent.training_state(),
-            "buffer": self.buffer.state_dict(),
-            "rng": self.rng.bit_generator.state,
-            "torch_rng": torch.get_rng_state(),
-            "env": torch.frombuffer(bytearray(env), dtype=torch.uint8),
-        }
-
-    def load_state_dict(self, state: dict):
-        """Continue from ``state_dict()``; raises ValueError if it is not one of this format."""
-        if state.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(f"checkpoint format {state.get('format')!r}, this man reads format {CHECKPOINT_FORMAT}")
-        self.agent.load_training_state(state["agent"])
-        self.buffer.load_state_dict(state["buffer"])
-        self.rng.bit_generator.state = state["rng"]
-        torch.set_rng_state(state["torch_rng"])
-        self.env = pickle.loads(state["env"].numpy().tobytes())  # a checkpoint is trusted input
-        self.step, self.episode = state["step"], state["episode"]
-        self.obs = state["obs"].numpy()
-        self.mask = None if state["mask"] is None else state["mask"].numpy()
-        self.episode_return, self.episode_length = state["episode_return"], state["episode_length"]
-
-
 @dataclass
 class Result:
     """What :func:`train` returns."""
@@ -1267,7 +1388,10 @@ def train(env, agent="man", eval_env=None, callback=None, **settings) -> Result:
     result = Result(trainer.agent, None)
 
     def record(event):
-        (result.episodes if isinstance(event, Episode) else result.evaluations).append(event)
+        if isinstance(event, Episode):
+            result.episodes.append(event)
+        elif isinstance(event, Evaluation):
+            result.evaluations.append(event)
         if callback is not None:
             callback(event)
 

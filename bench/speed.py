@@ -74,6 +74,32 @@ def ours(agent_kind, dims, steps):
     return env_rate, 1 / per_update, per_update, trainer.agent
 
 
+def network_ms(dims, repeats=200):
+    """ms per forward and backward pass of MAN's n networks on a batch at the N-D maze (3N
+    inputs): the plain ``man.ReferenceQNetworks`` against the stacked ``man.QNetworks`` that
+    the agent runs. Both compute the same functions (tests/test_deep.py)."""
+    nvec, obs_dim = (3,) * dims, 3 * dims
+    s = torch.randn(BATCH, obs_dim)
+    a = torch.stack([torch.randint(3, (BATCH,)) for _ in nvec], dim=-1)
+    stacked, reference = man.QNetworks(obs_dim, nvec, HIDDEN), man.ReferenceQNetworks(obs_dim, nvec, HIDDEN)
+
+    def stacked_pass():
+        q = stacked(stacked.enrich(s, a))  # (n, B, 3)
+        q.gather(-1, a.T[..., None]).sum().backward()
+
+    def reference_pass():
+        sum(reference(k, s, a).gather(-1, a[:, k, None]).sum() for k in range(dims)).backward()
+
+    times = []
+    for one_pass in (stacked_pass, reference_pass):
+        one_pass()
+        start = time.perf_counter()
+        for _ in range(repeats):
+            one_pass()
+        times.append((time.perf_counter() - start) / repeats * 1e3)
+    return times
+
+
 class FlatActions(gym.ActionWrapper):
     """The maze with one Discrete(prod K) action: the mixed-radix index of ``man.flat_index``."""
 
@@ -126,6 +152,10 @@ def main():
             rows.append({"agent": "sb3-dqn", "dims": dims, "env_steps_per_s": round(rate, 1), "updates_per_s": "",
                          "ms_per_step": round(1e3 / rate, 3), "roofline_ms_per_update": "", "update_over_roofline": ""})
     report(rows, gflops, args.out)
+    for dims in (6,) if args.quick else (2, 6, 10):
+        stacked, reference = network_ms(dims)
+        print(f"{dims}-D, MAN's {dims} networks, forward and backward on a batch of {BATCH}: stacked (man.QNetworks) "
+              f"{stacked:.2f} ms, the plain reference (man.ReferenceQNetworks) {reference:.2f} ms, {reference / stacked:.1f}x")
 
 
 def report(rows, gflops, out: Path):

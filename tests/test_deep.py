@@ -43,7 +43,8 @@ def test_man_with_one_sub_action_is_double_dqn(loss):
 
 
 def separate_mlps(net: man.QNetworks):
-    """n plain nn.Sequential MLPs with the weights copied out of the stacked module."""
+    """n plain nn.Sequential MLPs with the weights copied out of the stacked module, whatever
+    its head widths (a shared first layer, no enrichment)."""
     mlps = []
     for k, K in enumerate(net.nvec):
         layers = []
@@ -59,31 +60,72 @@ def separate_mlps(net: man.QNetworks):
     return mlps
 
 
-def test_stacked_networks_equal_separate_mlps():
+def reference_of(net: man.QNetworks) -> man.ReferenceQNetworks:
+    """The plain networks of man.ReferenceQNetworks with the weights copied out of the stacked,
+    padded module (flat observations, no torso)."""
+    hidden = tuple(weight.shape[2] for weight in net.weights[:-1])
+    reference = man.ReferenceQNetworks(net.features, net.nvec, hidden)
+    for k, head in enumerate(reference.heads):
+        linears = [m for m in head if isinstance(m, nn.Linear)]
+        for linear, weight, bias in zip(linears, net.weights, net.biases):
+            w_out, w_in = linear.weight.shape
+            with torch.no_grad():
+                linear.weight.copy_(weight[k, :w_in, :w_out].T)
+                linear.bias.copy_(bias[k, 0, :w_out])
+    return reference
+
+
+def test_stacked_networks_equal_the_reference_networks():
     """One batched matmul per layer computes exactly n separate MLPs: outputs and gradients."""
     torch.manual_seed(0)
     net = man.QNetworks(obs_dim=4, nvec=(3, 5, 2), hidden=(8, 6))
-    mlps = separate_mlps(net)
+    reference = reference_of(net)
     s = torch.randn(10, 4)
     a = torch.stack([torch.randint(K, (10,)) for K in (3, 5, 2)], dim=-1)
     u = net.enrich(s, a)  # (3, 10, width)
     q = net(u)
     weights = torch.randn(3, 10, 5)
     for k, K in enumerate(net.nvec):
-        u_k = u[k, :, : net.offsets[k]]
-        expected = mlps[k](u_k)
+        expected = reference(k, s, a)  # (10, K^k)
         torch.testing.assert_close(q[k, :, :K], expected)
         torch.testing.assert_close(net.level(k, u[k]), expected)
         assert torch.isinf(q[k, :, K:]).all()  # padding outputs never win a max
         (expected * weights[k, :, :K]).sum().backward()
     sum((q[k, :, :K] * weights[k, :, :K]).sum() for k, K in enumerate(net.nvec)).backward()
-    for k, mlp in enumerate(mlps):
-        linears = [m for m in mlp if isinstance(m, nn.Linear)]
+    for k, head in enumerate(reference.heads):
+        linears = [m for m in head if isinstance(m, nn.Linear)]
         for layer, linear in enumerate(linears):
             w_in, w_out = linear.weight.shape[1], linear.weight.shape[0]
             grad = net.weights[layer].grad[k]
             torch.testing.assert_close(grad[:w_in, :w_out], linear.weight.grad.T)
             assert (grad[w_in:] == 0).all() and (grad[:, w_out:] == 0).all()  # padding stays zero
+
+
+def test_the_stacked_enriched_state_is_enrich_of_each_level_padded():
+    net = man.QNetworks(obs_dim=3, nvec=(3, 2, 4), hidden=(4,))
+    s, a = torch.randn(6, 3), torch.stack([torch.randint(K, (6,)) for K in (3, 2, 4)], dim=-1)
+    u = net.enrich(s, a)
+    for k in range(3):
+        u_k = man.enrich(s, a, k, net.nvec)  # (6, 3 + K^1 + ... + K^{k-1})
+        assert u_k.shape[1] == net.offsets[k]
+        assert torch.equal(u[k, :, : net.offsets[k]], u_k) and (u[k, :, net.offsets[k]:] == 0).all()
+
+
+def test_the_agent_chooses_and_targets_as_the_reference_code():
+    """The agent's greedy chain and paper target (fast path) equal greedy_chain and
+    reference_man_target on plain networks with the same weights."""
+    nvec, gamma = (3, 4, 2), 0.9
+    agent = man.Agent(5, nvec, agent="man", target="paper", hidden=(16, 8), gamma=gamma, seed=1)
+    with torch.no_grad():  # a target net apart from the online one
+        for p in agent.q_target.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    online, target = reference_of(agent.q_online), reference_of(agent.q_target)
+    batch = next(batches(5, nvec, 1, batch_size=64))
+    s, a, r, s_next, d = (torch.as_tensor(x) for x in batch[:5])
+    assert torch.equal(agent.greedy(s_next), man.greedy_chain(online, s_next))
+    for i in range(4):  # acting takes the same chain
+        assert agent.act(batch.s_next[i], explore=False).tolist() == man.greedy_chain(online, s_next[i:i + 1])[0].tolist()
+    torch.testing.assert_close(agent.targets(s, a, r, s_next, d), man.reference_man_target(online, target, r, s_next, d, gamma))
 
 
 def test_enriched_state_is_one_hot_of_the_earlier_sub_actions():

@@ -12,12 +12,10 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def test_a_wheel_install_runs_man_tabular_from_outside_the_checkout(tmp_path):
     source = tmp_path / "source"  # a copy: building in the checkout would leave build/ behind
-    listed = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
-                            capture_output=True, text=True, check=True).stdout.split()
-    for name in listed:
-        if (ROOT / name).is_file():
-            (source / name).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(ROOT / name, source / name)
+    source.mkdir()
+    for path in [ROOT / "pyproject.toml", ROOT / "README.md", *ROOT.glob("*.py")]:
+        shutil.copy2(path, source / path.name)
+    shutil.copytree(ROOT / "tabular", source / "tabular", ignore=shutil.ignore_patterns("__pycache__"))
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
                     str(tmp_path / "wheel"), str(source)], check=True, capture_output=True)
     (wheel,) = (tmp_path / "wheel").glob("man_rl-*.whl")

@@ -77,7 +77,7 @@ def test_act_is_greedy_chain_and_explores_every_sub_action():
 
 def test_tabular_q_is_watkins_q_learning_on_the_joint_action():
     agent = man.TabularQ((2, 3), alpha=0.5, gamma=0.9, epsilon=0.0)
-    agent.tables[0][("t", ())] = np.array([0.0, 0.0, 0.0, 0.0, 8.0, 0.0])  # best joint action (1, 1)
+    agent.table["t"] = np.array([0.0, 0.0, 0.0, 0.0, 8.0, 0.0])  # best joint action (1, 1)
     agent.update("s", (1, 2), 1.0, "t", False)
     assert agent.q("s")[man.flat_index(np.array([1, 2]), (2, 3))] == pytest.approx(0.5 * (1 + 0.9 * 8))
     assert agent.act("t", explore=False) == (1, 1)
@@ -99,5 +99,5 @@ def test_tabular_branch_learns_one_mean_target_per_state_without_the_earlier_sub
 
 
 def test_unknown_target_is_refused():
-    with pytest.raises(ValueError, match="unknown target"):
+    with pytest.raises(ValueError, match="target must be one of paper, code, chain, not .nope."):
         man.TabularMAQ((2,), target="nope")
