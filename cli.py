@@ -236,7 +236,7 @@ def tensorboard_writer():
     def writer(run_dir: Path, step: int):
         # purge_step: a resumed run hides the events of the steps after its checkpoint, which
         # it plays again, as metrics.csv drops their rows
-        return SummaryWriter(str(run_dir / "tensorboard"), purge_step=step or None)
+        return SummaryWriter(str(RunFolder(run_dir).tensorboard), purge_step=step or None)
 
     return writer
 
@@ -253,7 +253,7 @@ def save_checkpoint(run_dir: Path, trainer: man.Trainer, monitor: "Monitor"):
     if not all(torch.isfinite(p).all() for p in trainer.agent.q_online.parameters()):
         raise man.Diverged(f"the weights stopped being finite by step {trainer.step}")
     save_torch({**trainer.state_dict(), "metrics": monitor.metric_rows, "evals": monitor.eval_rows,
-                "best": monitor.best_weights, "wall_s": monitor.wall_s()}, run_dir / "checkpoint.pt")
+                "best": monitor.best_weights, "wall_s": monitor.wall_s()}, RunFolder(run_dir).checkpoint)
 
 
 def save_torch(obj, path: Path):
@@ -269,27 +269,88 @@ def cpu_copy(state: dict) -> dict:
     return {k: cpu_copy(v) if isinstance(v, dict) else v.detach().to("cpu", copy=True) for k, v in state.items()}
 
 
-def read_run(run_dir: Path, file: str, prefix: str = "") -> tuple[dict, dict]:
-    """config.json and ``file`` (a torch file) of a run folder, or a usage error (starting
-    with ``prefix``) saying what is missing or damaged."""
-    if not run_dir.is_dir():
-        fail(f"{prefix}{run_dir} is not a run folder")
-    for name in ("config.json", file):
-        if not (run_dir / name).is_file():
-            fail(f"{prefix}{run_dir} has no {name}")
+class RunFolder:
+    """A run folder (README: 'The run folder'): the one place that names its files and reads
+    and writes config.json and summary.json, for train, eval, report, compare and plot."""
 
-    def load(name, read):
+    def __init__(self, path):
+        self.path = Path(path)
+        (self.config, self.metrics, self.evals, self.summary, self.model, self.best, self.curve,
+         self.checkpoint) = (self.path / name for name in RUN_FILES)
+        self.log, self.tensorboard = self.path / "train.log", self.path / "tensorboard"  # man compare's; --tensorboard's
+
+    def weights(self, policy: str) -> Path:
+        """The weights file of ``policy``: 'final' (model.pt) or 'best' (best.pt)."""
+        return self.path / WEIGHTS[policy]
+
+    def report(self, policy: str) -> Path:
+        """Where 'man report' keeps its score of ``policy``'s weights."""
+        return self.path / f"report-{policy}.json"
+
+    def finished(self) -> bool:
+        return self.config.is_file() and self.summary.is_file()
+
+    def clear(self):
+        """Delete the files of a run, so that nothing of an old one survives beside a new one."""
+        for name in RUN_FILES:
+            (self.path / name).unlink(missing_ok=True)
+        shutil.rmtree(self.tensorboard, ignore_errors=True)
+
+    def read(self, file: Path, prefix: str = "") -> tuple[dict, dict]:
+        """config.json and ``file`` (a torch file of this folder), or a usage error (starting
+        with ``prefix``) saying what is missing or damaged."""
+        if not self.path.is_dir():
+            fail(f"{prefix}{self.path} is not a run folder")
+        for path in (self.config, file):
+            if not path.is_file():
+                fail(f"{prefix}{self.path} has no {path.name}")
+
+        def load(path, read):
+            try:
+                return read(path)
+            except Exception as error:  # truncated or corrupt: the same fix for the user
+                reason = (str(error).splitlines() or [""])[0]
+                fail(f"{prefix}{path} cannot be read, it is damaged ({type(error).__name__}: {reason})")
+
+        record = load(self.config, lambda path: json.loads(path.read_text()))
+        missing = [key for key in ("env", "env_id", "env_kwargs") if not isinstance(record, dict) or key not in record]
+        if missing:
+            fail(f"{prefix}{self.config} is not the config.json of a 'man train' run (no {missing[0]!r})")
+        return record, load(file, lambda path: torch.load(path, map_location="cpu", weights_only=True))
+
+    def read_checkpoint(self) -> tuple[dict, dict]:
+        """config.json and checkpoint.pt of a run to resume, checked to be of this format."""
+        record, state = self.read(self.checkpoint, "--resume: ")
+        if not isinstance(state, dict) or state.get("format") != man.CHECKPOINT_FORMAT:
+            fail(f"--resume {self.path}: checkpoint format {state.get('format') if isinstance(state, dict) else '?'}"
+                 f", this man reads format {man.CHECKPOINT_FORMAT}")
+        return record, state
+
+    def record(self) -> dict:
+        """config.json, of a run folder known to have one."""
+        return json.loads(self.config.read_text())
+
+    def read_summary(self) -> dict:
+        return json.loads(self.summary.read_text())
+
+    def read_evals(self) -> list[dict]:
+        """eval.csv's rows, as numbers."""
+        with open(self.evals, newline="") as f:
+            return [{key: float(value) for key, value in row.items() if value != ""} for row in csv.DictReader(f)]
+
+    def write_json(self, path: Path, value: dict):
+        path.write_text(json.dumps(value, indent=2) + "\n")
+
+    def last_step(self) -> int:
+        """The step of a run in progress: the first field of the last line of its metrics.csv."""
         try:
-            return read(run_dir / name)
-        except Exception as error:  # truncated or corrupt: the same fix for the user
-            reason = (str(error).splitlines() or [""])[0]
-            fail(f"{prefix}{run_dir / name} cannot be read, it is damaged ({type(error).__name__}: {reason})")
-
-    record = load("config.json", lambda path: json.loads(path.read_text()))
-    missing = [key for key in ("env", "env_id", "env_kwargs") if not isinstance(record, dict) or key not in record]
-    if missing:
-        fail(f"{prefix}{run_dir / 'config.json'} is not the config.json of a 'man train' run (no {missing[0]!r})")
-    return record, load(file, lambda path: torch.load(path, map_location="cpu", weights_only=True))
+            with open(self.metrics, "rb") as f:
+                f.seek(max(0, f.seek(0, os.SEEK_END) - 512))
+                text = f.read().decode(errors="replace")
+            complete = text[: text.rfind("\n")].splitlines()  # the last line may be half written
+            return int(complete[-1].split(",")[0])
+        except (OSError, ValueError, IndexError):
+            return 0
 
 
 def plain(value):
@@ -330,15 +391,6 @@ def recorded_settings(record: dict) -> dict:
     return {**settings, "hidden": tuple(settings["hidden"])}
 
 
-def load_checkpoint(run_dir: Path) -> tuple[dict, dict]:
-    """config.json and checkpoint.pt of a run to resume, checked to be of this format."""
-    record, state = read_run(run_dir, "checkpoint.pt", "--resume: ")
-    if not isinstance(state, dict) or state.get("format") != man.CHECKPOINT_FORMAT:
-        fail(f"--resume {run_dir}: checkpoint format {state.get('format') if isinstance(state, dict) else '?'}"
-             f", this man reads format {man.CHECKPOINT_FORMAT}")
-    return record, state
-
-
 class Monitor:
     """Receives the training loop's events: writes metrics.csv and eval.csv row by row, saves
     checkpoints and keeps the live display up to date. A resumed run starts from the rows its
@@ -356,8 +408,9 @@ class Monitor:
         self.episodes = [man.Episode(*r[:4], bool(r[4]), {n: v for n, v in zip(names, r[5:]) if v != ""})
                          for r in self.metric_rows]
         self.evaluations = [man.Evaluation(*r[:4], dict(zip(self.means, r[4:]))) for r in self.eval_rows]
-        self.metrics_file = open(run_dir / "metrics.csv", "w", newline="")
-        self.eval_file = open(run_dir / "eval.csv", "w", newline="")
+        self.folder = RunFolder(run_dir)
+        self.metrics_file = open(self.folder.metrics, "w", newline="")
+        self.eval_file = open(self.folder.evals, "w", newline="")
         self.metrics, self.evals = csv.writer(self.metrics_file), csv.writer(self.eval_file)
         self.metrics.writerows([["step", "episode", "return", "length", "success", *names], *self.metric_rows])
         self.evals.writerows([["step", "mean_return", "success_rate", "episodes", *self.means], *self.eval_rows])
@@ -369,7 +422,7 @@ class Monitor:
         self.wall_before, self.started = wall_before, time.perf_counter()  # the run's wall time before this part
         self.last_line = self.last_speed = (self.started, trainer.step)  # (time, step) of the last line, of the last speed
         if best_weights is not None:
-            save_torch(best_weights, run_dir / "best.pt")
+            save_torch(best_weights, self.folder.best)
 
     def __call__(self, event):
         if isinstance(event, man.Checkpoint):
@@ -400,7 +453,7 @@ class Monitor:
                 self.log_scalars("eval", {"mean_return": event.mean_return, "success_rate": event.success_rate, **event.metrics})
             if self.best is None or event.mean_return > self.best.mean_return:
                 self.best, self.best_weights = event, cpu_copy(self.trainer.agent.state_dict())
-                save_torch(self.best_weights, self.run_dir / "best.pt")
+                save_torch(self.best_weights, self.folder.best)
         if self.progress is not None:
             self.progress.update(self.task, completed=self.trainer.step)
 
@@ -519,7 +572,7 @@ def plot(run_dir: Path, episodes: list[man.Episode], evaluations: list[man.Evalu
             axis.set_ylim(-0.02, 1.02)
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(run_dir / "curve.png", dpi=110)
+    fig.savefig(RunFolder(run_dir).curve, dpi=110)
     plt.close(fig)
 
 
@@ -667,7 +720,8 @@ def new_plan(params: dict, given: set[str]) -> RunPlan:
 def resumed_plan(run_dir: Path, params: dict, given: set[str]) -> RunPlan | None:
     """The plan of a run that goes on from its checkpoint: its config.json's, with a larger
     --steps if given; None for a finished run with nothing to continue."""
-    record, state = load_checkpoint(run_dir)
+    folder = RunFolder(run_dir)
+    record, state = folder.read_checkpoint()
     changed = sorted(given - {"resume", "steps", "quiet", "keep_checkpoint", "log_every"})
     if changed:
         fail(f"{'ENV' if changed[0] == 'env' else '--' + changed[0].replace('_', '-')} would change the "
@@ -675,7 +729,7 @@ def resumed_plan(run_dir: Path, params: dict, given: set[str]) -> RunPlan | None
     steps = params["steps"] if "steps" in given else record["steps"]
     if steps < record["steps"]:
         fail(f"--steps {steps} is below the run's {record['steps']}: a resumed run can only be lengthened")
-    if (run_dir / "summary.json").is_file() and state["step"] >= steps:
+    if folder.summary.is_file() and state["step"] >= steps:
         typer.echo(f"{run_dir} is a finished run of {state['step']:,} steps: nothing to continue, nothing changed "
                    "(--steps N, larger, lengthens it)")
         return None
@@ -715,9 +769,7 @@ def new_run_folder(out: Path | None, env: str, agent: str, force: bool) -> Path:
         run_dir.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         fail(f"--out {run_dir}: cannot make the run folder ({error.strerror})")
-    for name in RUN_FILES:  # --force: nothing of the old run may survive beside the new one
-        (run_dir / name).unlink(missing_ok=True)
-    shutil.rmtree(run_dir / "tensorboard", ignore_errors=True)
+    RunFolder(run_dir).clear()  # --force: nothing of the old run may survive beside the new one
     return run_dir
 
 
@@ -726,7 +778,8 @@ def write_config(run_dir: Path, plan: RunPlan, config: man.Config):
               "eval_env_kwargs": eval_env_kwargs(plan.env, plan.env_kwargs), "preset": plan.preset,
               "threads": plan.threads, "keep_checkpoint": plan.keep_checkpoint, "tensorboard": plan.tensorboard,
               **dataclasses.asdict(config), "versions": versions()}
-    (run_dir / "config.json").write_text(json.dumps(record, indent=2) + "\n")
+    folder = RunFolder(run_dir)
+    folder.write_json(folder.config, record)
 
 
 def run_live(run_dir: Path, plan: RunPlan, trainer: man.Trainer, train_env, quiet: bool, log_every: float,
@@ -764,7 +817,7 @@ def run_live(run_dir: Path, plan: RunPlan, trainer: man.Trainer, train_env, quie
             typer.echo(f"interrupted at step {trainer.step:,}; checkpoint written. Resume with: man train --resume {run_dir}", err=True)
             raise typer.Exit(128 + interrupted[0])
     except man.Diverged as error:
-        kept = (f"the last good checkpoint is kept in {run_dir}" if (run_dir / "checkpoint.pt").is_file()
+        kept = (f"the last good checkpoint is kept in {run_dir}" if RunFolder(run_dir).checkpoint.is_file()
                 else "no checkpoint had been written yet")
         typer.echo(f"man train: error: {error}; training stopped, {kept}", err=True)
         raise typer.Exit(1)
@@ -777,11 +830,12 @@ def write_results(run_dir: Path, plan: RunPlan, trainer: man.Trainer, monitor: M
                   part_s: float):
     """The files of a finished run (checkpoint.pt or not, model.pt, summary.json, curve.png),
     every one before the summary table is printed: a reader of stdout who went away costs none."""
+    folder = RunFolder(run_dir)
     if plan.keep_checkpoint:
         save_checkpoint(run_dir, trainer, monitor)  # so that --resume --steps can go on from the end
     else:
-        (run_dir / "checkpoint.pt").unlink(missing_ok=True)
-    save_torch(trainer.agent.state_dict(), run_dir / "model.pt")
+        folder.checkpoint.unlink(missing_ok=True)
+    save_torch(trainer.agent.state_dict(), folder.model)
     steps_done = trainer.step - (plan.state["step"] if plan.state else 0)  # in this part
     summary = {"success_rate": final.success_rate, "mean_return": final.mean_return,
                "eval_episodes": final.episodes, "steps": trainer.step, "episodes": trainer.episode,
@@ -789,7 +843,7 @@ def write_results(run_dir: Path, plan: RunPlan, trainer: man.Trainer, monitor: M
                "wall_s": round(monitor.wall_s(), 2), **({"wall_s_resumed": round(part_s, 2)} if plan.state else {}),
                "steps_per_s": round(steps_done / part_s, 1),
                "device": str(trainer.agent.device), **final.metrics}
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    folder.write_json(folder.summary, summary)
     plot(run_dir, monitor.episodes, monitor.evaluations, plan.title, monitor.names, monitor.clipped)
     console.print(summary_table(f"{plan.title}: summary", {
         **evaluation_rows(final, trainer.config.eval_epsilon),
@@ -807,7 +861,7 @@ def write_results(run_dir: Path, plan: RunPlan, trainer: man.Trainer, monitor: M
 
 def load_agent(run_dir: Path, record: dict, state: dict, env, device: str) -> tuple[man.Config, man.Agent]:
     """A run's settings and its agent for ``env``, from its config.json (``record``) and weights
-    (``state``), as :func:`read_run` gives them."""
+    (``state``), as :meth:`RunFolder.read` gives them."""
     try:
         config = man.Config(**{**recorded_settings(record), "device": device})
         config.validate()
@@ -831,7 +885,8 @@ def open_run(run_dir: Path, policy: str = "final", device: str = "cpu", render_m
     """The agent of a run folder with the weights of ``policy`` ('final': model.pt, 'best':
     best.pt), its evaluation env and its settings; a usage error says what is missing or does
     not fit."""
-    record, state = read_run(Path(run_dir), WEIGHTS[policy])
+    folder = RunFolder(run_dir)
+    record, state = folder.read(folder.weights(policy))
     kwargs = eval_env_kwargs(record["env"], record["env_kwargs"])
     env = make_env(record["env_id"], kwargs if render_mode is None else {**kwargs, "render_mode": render_mode})
     config, agent = load_agent(Path(run_dir), record, state, env, device)
@@ -904,25 +959,26 @@ def table_i_score(run_dir: Path, record: dict, policy: str, episodes: int, devic
     """The run's mean human-normalised score with the weights of ``policy`` over ``episodes``
     fresh episodes of Table I's evaluation. Kept in ``RUN_DIR/report-POLICY.json`` with the
     protocol and the weights file it scored, and reused while both are the same."""
-    weights = run_dir / WEIGHTS[policy]
+    folder = RunFolder(run_dir)
+    weights = folder.weights(policy)
     if not weights.is_file():
         fail(f"{run_dir} has no {WEIGHTS[policy]} (a run from before best.pt was kept: use --policy final)")
     protocol = {"episodes": episodes, "epsilon": TABLE_I_EPSILON, "seed": REPORT_SEED,
                 "eval_env_kwargs": eval_env_kwargs(record["env"], record["env_kwargs"]),
                 "weights": WEIGHTS[policy], "weights_mtime_ns": weights.stat().st_mtime_ns}
-    cache = run_dir / f"report-{policy}.json"
+    cache = folder.report(policy)
     if cache.is_file():
         kept = json.loads(cache.read_text())
         if kept.get("protocol") == protocol:
             return kept["mean_normalized_score"]
     env = make_env(record["env_id"], protocol["eval_env_kwargs"])
-    _, agent = load_agent(run_dir, *read_run(run_dir, WEIGHTS[policy]), env, device)
+    _, agent = load_agent(run_dir, *folder.read(weights), env, device)
     task = progress.add_task(f"{run_dir.name}: {WEIGHTS[policy]}", total=episodes)
     evaluation = man.evaluate(agent, env, episodes, REPORT_SEED, TABLE_I_EPSILON,
                               episode_end=lambda i, env: progress.advance(task))
     score = evaluation.metrics["mean_normalized_score"]
-    cache.write_text(json.dumps({"protocol": protocol, "mean_normalized_score": score,
-                                 "mean_score": evaluation.metrics["mean_score"]}, indent=2) + "\n")
+    folder.write_json(cache, {"protocol": protocol, "mean_normalized_score": score,
+                              "mean_score": evaluation.metrics["mean_score"]})
     return score
 
 
@@ -942,12 +998,13 @@ def report(
     torch.set_num_threads(1)
     records = []
     for run_dir in run_dirs:
-        if not (run_dir / "config.json").is_file() or not (run_dir / "summary.json").is_file():
+        folder = RunFolder(run_dir)
+        if not folder.finished():
             fail(f"{run_dir} is not a finished run folder (no config.json or summary.json)")
-        record = json.loads((run_dir / "config.json").read_text())
+        record = folder.record()
         if record.get("env") != "atari" or record.get("env_kwargs", {}).get("game") not in envs.ATARI_SCORES:
             fail(f"{run_dir} is not a run of one of Table I's games ('man train atari --game NAME')")
-        records.append(RunRecord(run_dir, record, json.loads((run_dir / "summary.json").read_text()), []))
+        records.append(RunRecord(run_dir, record, folder.read_summary(), []))
     varying = [name for name in varying_settings(records) if name not in ("env_kwargs", "steps")]
     ours: dict[tuple[str, str], list[tuple[float, int]]] = {}  # (game, column) -> (score, steps) per run
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
@@ -1118,9 +1175,10 @@ def changed_setting(record: dict, job: Job) -> tuple[str, object] | None:
 def finished_run(job: Job) -> bool:
     """Whether ``job.run_dir`` holds this run, finished. A finished run made with other
     settings is a usage error: its folder would be overwritten only with --force."""
-    if not (job.run_dir / "summary.json").is_file() or not (job.run_dir / "config.json").is_file():
+    folder = RunFolder(job.run_dir)
+    if not folder.finished():
         return False
-    record = json.loads((job.run_dir / "config.json").read_text())
+    record = folder.record()
     changed = changed_setting(record, job)
     if changed is not None:
         name, value = changed
@@ -1132,29 +1190,17 @@ def finished_run(job: Job) -> bool:
 def resumed(job: Job) -> Job:
     """The job as it goes on: an unfinished run of these settings with a checkpoint resumes
     from it (the same command continues an interrupted comparison); any other starts afresh."""
-    checkpoint, config = job.run_dir / "checkpoint.pt", job.run_dir / "config.json"
-    if not checkpoint.is_file() or not config.is_file():
+    folder = RunFolder(job.run_dir)
+    if not folder.checkpoint.is_file() or not folder.config.is_file():
         return job
-    if changed_setting(json.loads(config.read_text()), job) is not None:
+    if changed_setting(folder.record(), job) is not None:
         return job
     return job._replace(args=["--resume", str(job.run_dir), "--quiet"])
 
 
-def run_step(run_dir: Path) -> int:
-    """The step of a run in progress: the first field of the last line of its metrics.csv."""
-    try:
-        with open(run_dir / "metrics.csv", "rb") as f:
-            f.seek(max(0, f.seek(0, os.SEEK_END) - 512))
-            text = f.read().decode(errors="replace")
-        complete = text[: text.rfind("\n")].splitlines()  # the last line may be half written
-        return int(complete[-1].split(",")[0])
-    except (OSError, ValueError, IndexError):
-        return 0
-
-
 def result_line(run_dir: Path) -> str:
-    summary = json.loads((run_dir / "summary.json").read_text())
-    record = json.loads((run_dir / "config.json").read_text())
+    folder = RunFolder(run_dir)
+    summary, record = folder.read_summary(), folder.record()
     parts = [f"return {summary['mean_return']:.1f}"]
     means = [key for key in summary if key.startswith("mean_") and key != "mean_return"]
     parts += [f"{key[5:].replace('_', ' ')} {metric_text(key, summary[key])}" for key in means] or [f"success {summary['success_rate']:.0%}"]
@@ -1178,22 +1224,22 @@ def run_jobs(jobs: list[Job], workers: int, quiet: bool) -> list[Job]:
                 while pending and len(active) < workers:
                     job = pending.popleft()
                     job.run_dir.mkdir(parents=True, exist_ok=True)
-                    log = open(job.run_dir / "train.log", "w")
+                    log = open(RunFolder(job.run_dir).log, "w")
                     process = subprocess.Popen([*command, *job.args], stdout=log, stderr=subprocess.STDOUT)
                     active[job.name] = (process, progress.add_task(job.name, total=job.steps), log, job)
                 for name, (process, task, log, job) in list(active.items()):
-                    progress.update(task, completed=run_step(job.run_dir))
+                    progress.update(task, completed=RunFolder(job.run_dir).last_step())
                     if process.poll() is None:
                         continue
                     log.close()
                     progress.remove_task(task)
                     progress.advance(overall)
                     del active[name]
-                    if process.returncode == 0 and (job.run_dir / "summary.json").is_file():
+                    if process.returncode == 0 and RunFolder(job.run_dir).summary.is_file():
                         progress.console.print(f"[green]✓[/] {name}: {result_line(job.run_dir)}")
                     else:
                         failed.append(job)
-                        last = ((job.run_dir / "train.log").read_text().strip().splitlines() or [""])[-1]
+                        last = (RunFolder(job.run_dir).log.read_text().strip().splitlines() or [""])[-1]
                         progress.console.print(f"[red]✗[/] {name} failed (exit {process.returncode}): {last}")
                 time.sleep(0.25)
     except KeyboardInterrupt:  # the runs got the Ctrl-C too: each saves a checkpoint and stops
@@ -1293,13 +1339,13 @@ def find_runs(paths: list[Path]) -> list[Path]:
     """Finished run folders: each path is one, or a folder of them (one level down)."""
     runs = []
     for path in paths:
-        if (path / "config.json").is_file():
+        if RunFolder(path).config.is_file():
             runs.append(path)
         elif path.is_dir():
-            runs += sorted(child for child in path.iterdir() if (child / "config.json").is_file())
+            runs += sorted(child for child in path.iterdir() if RunFolder(child).config.is_file())
         else:
             fail(f"{path} is not a run folder or a folder of runs")
-    finished = [run for run in runs if (run / "summary.json").is_file() and (run / "eval.csv").is_file()]
+    finished = [run for run in runs if RunFolder(run).finished() and RunFolder(run).evals.is_file()]
     if not finished:
         fail(f"no finished run folder (config.json, eval.csv, summary.json) in {', '.join(map(str, paths))}")
     skipped = len(runs) - len(finished)
@@ -1316,10 +1362,8 @@ class RunRecord(NamedTuple):
 
 
 def read_record(run_dir: Path) -> RunRecord:
-    with open(run_dir / "eval.csv", newline="") as f:
-        evals = [{key: float(value) for key, value in row.items() if value != ""} for row in csv.DictReader(f)]
-    return RunRecord(run_dir, json.loads((run_dir / "config.json").read_text()),
-                     json.loads((run_dir / "summary.json").read_text()), evals)
+    folder = RunFolder(run_dir)
+    return RunRecord(run_dir, folder.record(), folder.read_summary(), folder.read_evals())
 
 
 # settings that never make two runs different curves
