@@ -172,6 +172,9 @@ ENV_OPTIONS = {"maze": ("dims", "size", "max_steps", "obs", "reward", "max_movin
 ENV_DEFAULTS = {"maze": lambda kwargs: man.Config.maze() if kwargs.get("reward", "distance") == "distance" else man.Config(),
                 "stack": lambda kwargs: man.Config.stack(), "atari": lambda kwargs: man.Config.atari()}
 MAZE_DEFAULTS = man.Config.maze()  # what 'man train --help' shows
+# the env options that a preset sets unless they are typed: the paper's observation goes with
+# the paper's settings
+PRESET_ENV_OPTIONS = {"paper": {"obs": "paper"}}
 # the envs whose finished runs drop checkpoint.pt unless --keep-checkpoint: Atari's holds the
 # replay memory, about 7 GB
 DROP_CHECKPOINT = ("atari",)
@@ -373,8 +376,7 @@ def run_settings(params: dict, given: set[str]) -> tuple[str, dict, dict]:
     if preset == "paper" and env != "maze":
         fail(f"--preset paper is the maze's; {env!r} trains with its own defaults (README: 'Environments')")
     env_options = {name: plain(params[name]) for names in ENV_OPTIONS.values() for name in names}
-    if preset == "paper" and "obs" not in given:
-        env_options["obs"] = "paper"  # the paper's observation goes with the paper's settings
+    env_options.update({name: value for name, value in PRESET_ENV_OPTIONS.get(preset, {}).items() if name not in given})
     env_id, env_kwargs = env_spec(env, env_options, given & set(env_options))
     settings = config_settings(params)
     defaults = dataclasses.asdict(default_config(env, preset, env_kwargs))

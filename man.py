@@ -431,20 +431,24 @@ class Agent:
     # -- acting: Algorithm 1, lines 5-7 -------------------------------------------------------
 
     @torch.no_grad()
-    def chain(self, s, choose, valid=None):
-        """The sub-actions one after another (Algorithm 1, lines 5-7): ``a^k = choose(k, q_k)``
-        with ``q_k = Q^k(u^k, ·; θ)`` at ``u^k = (s, a^1, ..., a^{k-1})`` (Definition 2), -inf
-        at the actions that ``valid`` (from :meth:`valid`) rules out. Acting (ε-greedy) and the
-        targets (the greedy chain) both choose here. ``s``: (B, *obs_shape); ``choose`` returns
-        (B,) long or an int. Returns (B, n) long."""
+    def chain(self, s, explored=None, valid=None):
+        """The sub-actions one after another (Algorithm 1, lines 5-7): ``a^k = explored(k)``,
+        a sub-action chosen at random, or where that is None the greedy ``argmax Q^k(u^k, ·; θ)``
+        at ``u^k = (s, a^1, ..., a^{k-1})`` (Definition 2) over the actions that ``valid``
+        (from :meth:`valid`) allows. Acting (ε-greedy) and the greedy chain of the targets
+        (``explored=None``) both choose here. ``s``: (B, *obs_shape). Returns (B, n) long."""
         net, B = self.q_online, s.shape[0]
-        phi = net.encode(s)  # (n, B, F)
+        phi = None  # (n, B, F), computed at the first greedy choice: a CNN costs milliseconds
         u = torch.zeros((B, net.width), device=s.device)  # φ^k(s), then the codes of a^1..a^{k-1}
         a = torch.zeros((B, self.n), dtype=torch.long, device=s.device)
         rows = torch.arange(B, device=s.device)
         for k in range(self.n):
-            u[:, : net.features] = phi[k]
-            a[:, k] = choose(k, masked(net.level(k, u), None if valid is None else valid[k]))  # q_k: (B, K^k)
+            a_k = None if explored is None else explored(k)
+            if a_k is None:  # greedy
+                phi = net.encode(s) if phi is None else phi
+                u[:, : net.features] = phi[k]
+                a_k = masked(net.level(k, u), None if valid is None else valid[k]).argmax(dim=-1)  # (B,)
+            a[:, k] = a_k
             if k < self.n - 1 and net.enriched:
                 u[rows, net.offsets[k] + a[:, k]] = 1.0  # u^{k+1} = (u^k, a^k)
         return a
@@ -452,7 +456,7 @@ class Agent:
     def greedy(self, s, valid=None):
         """The greedy chain of the online nets, ``A^k = argmax Q^k((s, A^{1:k-1}); θ^k)``
         (Algorithm 1, the argmax line): (B, *obs_shape) -> (B, n) long."""
-        return self.chain(s, lambda k, q_k: q_k.argmax(dim=-1), valid)
+        return self.chain(s, None, valid)
 
     @torch.no_grad()
     def act(self, obs, explore=True, mask=None) -> np.ndarray:
@@ -464,14 +468,14 @@ class Agent:
         # "joint": one draw for the whole action; "sub": one per sub-action (the same for DQN)
         joint = explore and self.explore == "joint" and self.rng.random() < self.epsilon
 
-        def choose(k, q_k):  # ε-greedy π^k(u^k)
+        def explored(k):  # π^k(u^k) explores with probability ε: a uniformly random (valid) a^k
             if joint or explore and self.explore == "sub" and self.rng.random() < self.epsilon:
                 if valid is None:
                     return int(self.rng.integers(self.nvec[k]))
                 return int(self.rng.choice(np.flatnonzero(valid[k, 0, : self.nvec[k]].cpu().numpy())))  # a valid one
-            return q_k.argmax(dim=-1)
+            return None  # the greedy a^k
 
-        a = self.chain(s, choose, valid)[0].cpu().numpy()  # (n,)
+        a = self.chain(s, explored, valid)[0].cpu().numpy()  # (n,)
         return a if self.factored else split_index(int(a[0]), self.env_nvec)
 
     # -- the targets: Algorithm 1's y^k line ------------------------------------------------------
