@@ -145,7 +145,7 @@ def parse_hidden(text: str) -> tuple[int, ...]:
 
 
 # the optional packages of each extra of pyproject.toml, by the module a missing one is
-EXTRAS = {"pybullet": "stack", "ale_py": "atari", "cv2": "atari", "tensorboard": "tensorboard"}
+EXTRAS = {"pybullet": "stack", "ale_py": "atari", "cv2": "atari", "tensorboard": "tensorboard", "ray": "ray"}
 NEEDS_EXTRA = {envs.ENVS["stack"]: "stack", envs.ENVS["atari"]: "atari"}  # the envs that need one
 
 
@@ -281,6 +281,7 @@ class RunFolder:
         (self.config, self.metrics, self.evals, self.summary, self.model, self.best, self.curve,
          self.checkpoint) = (self.path / name for name in RUN_FILES)
         self.log, self.tensorboard = self.path / "train.log", self.path / "tensorboard"  # man compare's; --tensorboard's
+        self.stop = self.path / "stop"  # man compare --ray: the driver's Ctrl-C, for the run's task
 
     def weights(self, policy: str) -> Path:
         """The weights file of ``policy``: 'final' (model.pt) or 'best' (best.pt)."""
@@ -1060,7 +1061,7 @@ def report(
 
 # the options of 'man compare' that name a grid axis; every other 'man train' option given to
 # it goes to every run unchanged
-COMPARE_OWNS = ("env", "agent", "target", "seed", "dims", "game", "lr", "steps", "out", "force", "quiet", "resume")
+COMPARE_OWNS = ("env", "agent", "target", "seed", "dims", "game", "lr", "steps", "out", "force", "quiet", "resume", "ray")
 
 
 def comma_list(text: str | None, kind, option: str) -> list | None:
@@ -1253,6 +1254,123 @@ def run_jobs(jobs: list[Job], workers: int, quiet: bool) -> list[Job]:
     return failed
 
 
+# man compare --ray: every run a Ray task, placed by Ray across the cluster. The run folders are
+# written by the workers straight into --out, which must be on a filesystem that every node
+# shares (on one machine it is): then a run killed with its worker resumes from the checkpoint
+# that it left there, and the driver draws the figures from the same folders.
+RAY_RETRIES = 3  # attempts after a worker dies, each resuming from the last checkpoint
+
+
+def as_a_run_process():
+    """In the 'man train' process of a Ray task, before it starts (Linux). Ray's worker blocks
+    signals in its threads, and a child inherits the mask: unblock them, or the run never sees
+    the Ctrl-C that stops it at a checkpoint. And SIGKILL the run when the worker dies
+    (PR_SET_PDEATHSIG), so that the retried task never finds it still writing the folder."""
+    import ctypes
+
+    signal.pthread_sigmask(signal.SIG_SETMASK, set())
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
+    except (AttributeError, OSError):
+        pass  # not Linux: a killed worker may leave its run going until it ends
+
+
+def train_task(job: Job) -> int:
+    """One run of 'man compare --ray', on whatever node Ray placed it: a 'man train' process
+    in the job's run folder (output appended to train.log). A retried task, whose first worker
+    died, finds the checkpoint of that attempt and resumes from it. The driver's Ctrl-C comes
+    as the file RUN_DIR/stop, on the filesystem that the nodes share: the run then gets Ctrl-C,
+    writes a checkpoint and stops. Returns the exit code of 'man train'."""
+    job = resumed(job)
+    folder = RunFolder(job.run_dir)
+    folder.path.mkdir(parents=True, exist_ok=True)
+    folder.stop.unlink(missing_ok=True)  # left by an earlier, interrupted command
+    with open(folder.log, "a") as log:
+        process = subprocess.Popen([sys.executable, "-m", "cli", "train", *job.args], stdout=log,
+                                   stderr=subprocess.STDOUT, preexec_fn=as_a_run_process)
+        while process.poll() is None:
+            if folder.stop.exists():
+                process.send_signal(signal.SIGINT)
+                process.wait()
+                folder.stop.unlink(missing_ok=True)
+                break
+            time.sleep(0.2)
+        return process.returncode
+
+
+def absolute(job: Job) -> Job:
+    """The job with its run folder as an absolute path, in its arguments too: a Ray worker
+    does not start in the driver's working directory."""
+    run_dir = job.run_dir.resolve()
+    args = [str(run_dir) if i and job.args[i - 1] in ("--out", "--resume") else arg for i, arg in enumerate(job.args)]
+    return job._replace(run_dir=run_dir, args=args)
+
+
+def run_jobs_on_ray(jobs: list[Job], address: str, cpus: float, gpus: float, workers: int, quiet: bool) -> list[Job]:
+    """Run the jobs as Ray tasks of ``cpus`` CPUs and ``gpus`` GPUs each (fractions allowed),
+    with a progress bar per run in progress and one for all; returns the jobs that failed.
+    ``address``: 'local' starts Ray on this machine with room for ``workers`` runs at once;
+    anything else is the address of a running cluster ('auto': the one this machine is in)."""
+    try:
+        import ray
+    except ModuleNotFoundError:
+        fail(f"--ray needs the ray package: {pip_hint('ray')}")
+    local = address == "local"
+    ray.init(address=None if local else address, num_cpus=math.ceil(workers * cpus) if local else None,
+             log_to_driver=False, include_dashboard=False, logging_level="ERROR")
+    # Ray pickles a function and its types by reference when their module imports on the
+    # workers: the module 'cli', not '__main__' (python -m cli, python cli.py)
+    module = importlib.import_module("cli")
+    task = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=RAY_RETRIES)(module.train_task)
+    pending = {task.remote(module.Job(*job)): job for job in sorted(jobs, key=lambda job: -job.cost)}
+    failed = []
+    progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                        TimeRemainingColumn(), console=console, disable=quiet)
+    overall = progress.add_task("runs on Ray", total=len(jobs))
+    bars: dict[str, object] = {}  # the runs under way: the first that wrote a metrics.csv row
+    try:
+        with progress:
+            while pending:
+                done, _ = ray.wait(list(pending), num_returns=len(pending), timeout=0.25)
+                for ref in done:
+                    job = pending.pop(ref)
+                    try:
+                        code = ray.get(ref)
+                    except ray.exceptions.RayError as error:  # the worker died more than RAY_RETRIES times
+                        code = f"Ray: {type(error).__name__}"
+                    if job.name in bars:
+                        progress.remove_task(bars.pop(job.name))
+                    progress.advance(overall)
+                    if code == 0 and RunFolder(job.run_dir).summary.is_file():
+                        progress.console.print(f"[green]✓[/] {job.name}: {result_line(job.run_dir)}")
+                    else:
+                        failed.append(job)
+                        log = RunFolder(job.run_dir).log
+                        last = (log.read_text().strip().splitlines() or [""])[-1] if log.is_file() else ""
+                        progress.console.print(f"[red]✗[/] {job.name} failed ({code}): {last}")
+                for job in pending.values():
+                    step = RunFolder(job.run_dir).last_step()
+                    if step and job.name not in bars:
+                        bars[job.name] = progress.add_task(job.name, total=job.steps)
+                    if job.name in bars:
+                        progress.update(bars[job.name], completed=step)
+    except KeyboardInterrupt:  # the queued tasks are cancelled; each run under way writes a checkpoint and stops
+        started = {ref: job for ref, job in pending.items() if RunFolder(job.run_dir).log.is_file()}
+        for ref, job in pending.items():
+            if ref not in started:
+                ray.cancel(ref)
+        for job in started.values():
+            RunFolder(job.run_dir).stop.touch()
+        ray.wait(list(started), num_returns=len(started), timeout=120)
+        unfinished = [job for job in pending.values() if not RunFolder(job.run_dir).summary.is_file()]
+        typer.echo(f"interrupted; {len(unfinished)} runs unfinished. The same command goes on "
+                   "(finished runs are kept, unfinished ones resume from their checkpoints)", err=True)
+        raise typer.Exit(130)
+    finally:
+        ray.shutdown()
+    return failed
+
+
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
 def compare(
     ctx: typer.Context,
@@ -1269,6 +1387,9 @@ def compare(
     out: Path = typer.Option(None, help="Folder of the runs, figures and summary (default: runs/compare-ENV)."),
     force: bool = typer.Option(False, "--force", help="Run again the runs that DIR already holds."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
+    ray_address: str = typer.Option(None, "--ray", metavar="ADDRESS", help="Run every pairing as a Ray task (the ray extra): 'local' starts Ray here; 'auto' or an address joins a cluster, whose nodes must share --out (README: 'Comparisons on a cluster')."),
+    cpus_per_run: float = typer.Option(1.0, min=0.0, help="--ray: the CPUs each run asks Ray for."),
+    gpus_per_run: float = typer.Option(0.0, min=0.0, help="--ray: the GPUs each run asks Ray for (fractions share one)."),
 ):
     """Run every pairing of agents, seeds, dimensions and learning rates as ordinary run folders
     under --out, in parallel; then draw the figures and the summary table ('man plot').
@@ -1320,14 +1441,21 @@ def compare(
         jobs_all.append(Job(name, out / name, args, env_id, env_kwargs, settings,
                             cost=(d or 1) * (1.5 if a in ("man", "branch") else 1)))
     unfinished = jobs_all if force else [job for job in jobs_all if not finished_run(job)]
-    check_replay_memory(unfinished, jobs)
+    check_replay_memory(unfinished, jobs if ray_address in (None, "local") else 1)  # a cluster's nodes: one run each at least
     to_run = unfinished if force else [resumed(job) for job in unfinished]
     reused, resuming = len(jobs_all) - len(to_run), sum(job.args[0] == "--resume" for job in to_run)
     console.print(f"[bold]man compare {env}[/]: {len(jobs_all)} runs in {out}"
                   + (f" ({reused} finished before, reused)" if reused else "")
                   + (f" ({resuming} resumed from their checkpoints)" if resuming else "")
                   + (f", {min(jobs, len(to_run))} at a time" if to_run else ""))
-    failed = run_jobs(to_run, jobs, quiet) if to_run else []
+    if not to_run:
+        failed = []
+    elif ray_address is None:
+        failed = run_jobs(to_run, jobs, quiet)
+    else:
+        failed_names = {job.name for job in run_jobs_on_ray([absolute(job) for job in to_run], ray_address,
+                                                            cpus_per_run, gpus_per_run, jobs, quiet)}
+        failed = [job for job in to_run if job.name in failed_names]
     finished = [job.run_dir for job in jobs_all if job not in failed]
     if finished:
         draw_comparison(finished, out)

@@ -260,9 +260,12 @@ class TabularMAQ:
         return y
 
     def update(self, state, action, reward, next_state, terminated) -> None:
-        """Eq. (7) ``update_final`` for k = 1..n:
-        ``Q^k(u^k_t, a^k_t) := (1 − α) Q^k(u^k_t, a^k_t) + α y^k``, written as
-        ``Q^k += α [y^k − Q^k]``. All n targets are computed before any table changes.
+        """Eq. (7) ``update_final`` for k = 1..n, with j = 1 + (k mod n):
+
+            Q^k(u^k_t, a^k_t) := (1 − α) Q^k(u^k_t, a^k_t) + α [r_t + γ max_{a^j} Q^j(u^j_{t+1}, a^j)]
+
+        written ``Q^k += α [y^k − Q^k]``, the bracket being :meth:`targets`' y^k. All n
+        targets are computed before any table changes.
         """
         action = tuple(int(a_k) for a_k in action)
         y = self.targets(state, action, reward, next_state, terminated)

@@ -1,0 +1,92 @@
+"""``man compare --ray`` on a real local Ray cluster (the ray extra; skipped without it): the
+same results as a local comparison, and a run whose worker is killed resumes from its checkpoint."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("ray")
+
+RUNS = ["maze", "--dims", "2", "--seeds", "1", "--learning-starts", "100", "--eval-episodes", "5", "--hidden", "16",
+        "--quiet"]
+
+
+def compare(*args, out: Path, **popen):
+    command = [sys.executable, "-m", "cli", "compare", *RUNS, *map(str, args), "--out", str(out)]
+    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **popen)
+
+
+def finished(process, timeout=600):
+    out, err = process.communicate(timeout=timeout)
+    assert process.returncode == 0, err[-2000:]
+    return out
+
+
+def without_wall_time(path: Path) -> list[list[str]]:
+    rows = list(csv.reader(path.open()))
+    keep = [i for i, name in enumerate(rows[0]) if not name.startswith("wall_s")]
+    return [[row[i] for i in keep] for row in rows]
+
+
+def test_a_comparison_on_ray_writes_what_the_local_one_writes(tmp_path):
+    args = ["--agents", "man,dqn", "--steps", 600, "--eval-every", 300]
+    finished(compare(*args, out=tmp_path / "local"))
+    finished(compare(*args, "--ray", "local", "--jobs", 2, out=tmp_path / "ray"))
+    assert without_wall_time(tmp_path / "ray" / "summary.csv") == without_wall_time(tmp_path / "local" / "summary.csv")
+    for run in ("maze-2d-man-s0", "maze-2d-dqn-s0"):
+        assert (tmp_path / "ray" / run / "metrics.csv").read_bytes() == (tmp_path / "local" / run / "metrics.csv").read_bytes()
+
+
+def process_of(run_dir: Path) -> tuple[int, int]:
+    """The pid of the 'man train' process writing ``run_dir``, and its parent's (the Ray worker)."""
+    for entry in Path("/proc").iterdir():
+        try:
+            command = (entry / "cmdline").read_bytes().split(b"\0")
+            if b"train" in command and str(run_dir).encode() in command:
+                return int(entry.name), int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+    raise AssertionError(f"no process writes {run_dir}")
+
+
+def test_a_run_whose_ray_worker_is_killed_resumes_and_ends_as_the_uninterrupted_run(tmp_path):
+    args = ["--agents", "man", "--steps", 6000, "--eval-every", 1000, "--checkpoint-every", 500]
+    reference = compare(*args, out=tmp_path / "local")
+    process = compare(*args, "--ray", "local", "--jobs", 1, out=tmp_path / "ray")
+    run_dir = (tmp_path / "ray" / "maze-2d-man-s0").resolve()
+    deadline = time.time() + 300
+    while not (run_dir / "checkpoint.pt").exists():
+        assert process.poll() is None and time.time() < deadline, process.communicate()
+        time.sleep(0.05)
+    train, worker = process_of(run_dir)
+    os.kill(worker, signal.SIGKILL)  # the Ray worker dies, and the run with it
+    finished(process)
+    finished(reference)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert "wall_s_resumed" in summary  # the retried task resumed from the checkpoint, it did not start afresh
+    assert (run_dir / "metrics.csv").read_bytes() == (tmp_path / "local" / "maze-2d-man-s0" / "metrics.csv").read_bytes()
+    assert not Path(f"/proc/{train}").exists() or b"zombie" in Path(f"/proc/{train}/status").read_bytes().lower()
+
+
+def test_ctrl_c_on_the_driver_stops_the_runs_at_a_checkpoint_and_the_same_command_goes_on(tmp_path):
+    args = ["--agents", "man", "--steps", 20000, "--eval-every", 0, "--checkpoint-every", 1000, "--ray", "local", "--jobs", 1]
+    process = compare(*args, out=tmp_path / "ray")
+    run_dir = (tmp_path / "ray" / "maze-2d-man-s0").resolve()
+    deadline = time.time() + 300
+    while not (run_dir / "checkpoint.pt").exists():
+        assert process.poll() is None and time.time() < deadline, process.communicate()
+        time.sleep(0.05)
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=180)
+    assert process.returncode == 130 and "interrupted; 1 runs unfinished" in err, err[-2000:]
+    assert "interrupted at step" in (run_dir / "train.log").read_text()  # the run wrote its checkpoint and stopped
+    assert not (run_dir / "summary.json").exists()
+    assert "1 resumed from their checkpoints" in " ".join(finished(compare(*args, out=tmp_path / "ray")).split())
+    assert "wall_s_resumed" in json.loads((run_dir / "summary.json").read_text())
