@@ -1318,6 +1318,11 @@ def run_jobs_on_ray(jobs: list[Job], address: str, cpus: float, gpus: float, wor
     local = address == "local"
     ray.init(address=None if local else address, num_cpus=math.ceil(workers * cpus) if local else None,
              log_to_driver=False, include_dashboard=False, logging_level="ERROR")
+    resources = ray.cluster_resources()
+    for name, need in (("CPU", cpus), ("GPU", gpus)):
+        if need > resources.get(name, 0):  # the tasks would wait for ever
+            ray.shutdown()
+            fail(f"--{name.lower()}s-per-run {need:g}: the Ray cluster has {resources.get(name, 0):g} {name}s in all")
     # Ray pickles a function and its types by reference when their module imports on the
     # workers: the module 'cli', not '__main__' (python -m cli, python cli.py)
     module = importlib.import_module("cli")

@@ -90,3 +90,13 @@ def test_ctrl_c_on_the_driver_stops_the_runs_at_a_checkpoint_and_the_same_comman
     assert not (run_dir / "summary.json").exists()
     assert "1 resumed from their checkpoints" in " ".join(finished(compare(*args, out=tmp_path / "ray")).split())
     assert "wall_s_resumed" in json.loads((run_dir / "summary.json").read_text())
+
+
+def test_runs_that_ask_for_more_than_the_cluster_has_are_refused(tmp_path):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a GPU")
+    process = compare("--agents", "man", "--steps", 200, "--ray", "local", "--gpus-per-run", 1, out=tmp_path / "ray")
+    _, err = process.communicate(timeout=300)
+    assert process.returncode == 2 and "--gpus-per-run 1: the Ray cluster has 0 GPUs in all" in err, err
