@@ -657,6 +657,7 @@ def train(
     eval_seed: int = typer.Option(MAZE_DEFAULTS.eval_seed, min=0, help="Evaluation episode i resets its env with seed EVAL_SEED + i.", rich_help_panel=RUN),
     device: str = typer.Option(MAZE_DEFAULTS.device, help="auto, cpu or cuda.", rich_help_panel=RUN),
     threads: int = typer.Option(1, min=1, help="torch CPU threads (1 is fastest for these small nets).", rich_help_panel=RUN),
+    compile: bool = typer.Option(False, "--compile", help="Compile the update with torch.compile (a GPU: CUDA graphs): faster after seconds to minutes of compiling; results equal to float rounding (README: 'Speed').", rich_help_panel=RUN),
     checkpoint_every: int = typer.Option(10_000, min=0, help="Write checkpoint.pt every that many steps (0: only on Ctrl-C).", rich_help_panel=RUN),
     keep_checkpoint: bool = typer.Option(None, "--keep-checkpoint/--drop-checkpoint", help="Keep checkpoint.pt once the run is done, so that --resume --steps can lengthen it (default: kept, except for atari, whose replay makes it 7 GB).", rich_help_panel=RUN, show_default=False),
     resume: Path = typer.Option(None, help="Continue this run folder from its checkpoint; only --steps (raised), --quiet and --keep-checkpoint/--drop-checkpoint may be given beside it.", rich_help_panel=RUN),

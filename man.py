@@ -407,7 +407,7 @@ class Agent:
 
     def __init__(self, obs_dim, nvec, agent="man", target="paper", hidden=(128, 128), lr=1e-3,
                  gamma=0.99, tau=0.005, target_update_every=0, loss="huber", device="cpu", seed=0,
-                 shared_torso=False, adam_eps=1e-8, explore="sub"):
+                 shared_torso=False, adam_eps=1e-8, explore="sub", compile=False):
         for name, value in (("agent", agent), ("target", target), ("loss", loss), ("explore", explore)):
             check_choice(name, value)
         self.kind, self.target, self.loss, self.explore = agent, target, loss, explore
@@ -430,6 +430,10 @@ class Agent:
         self.rng = np.random.default_rng(seed)  # exploration
         self.epsilon = 1.0
         self.updates = 0
+        # compile=True: the loss (targets, forward, and so its backward) through torch.compile,
+        # with CUDA graphs on a GPU; the same results within float rounding (README, *Speed*)
+        self.compiled_loss = self.td_loss if not compile else torch.compile(
+            self.td_loss, mode="reduce-overhead" if self.device.type == "cuda" else None)
 
     # -- acting: Algorithm 1, lines 5-7 -------------------------------------------------------
 
@@ -536,17 +540,22 @@ class Agent:
         s, a_env, r, s_next, terminated, mask, mask_next = (
             None if x is None else torch.as_tensor(x, device=self.device) for x in batch)
         a = a_env if self.factored else flat_index(a_env, self.env_nvec)[:, None]  # (B, n)
-        y = self.targets(s, a, r, s_next, terminated, mask, mask_next)  # (B, n)
-        q = self.q_online(self.q_online.enrich(s, a))  # (n, B, max K)
-        q_taken = q.gather(-1, a.T[..., None]).squeeze(-1).T  # (B, n): Q^k(u^k_t, a^k_t)
-        td_loss = F.smooth_l1_loss if self.loss == "huber" else F.mse_loss
-        loss = td_loss(q_taken, y, reduction="none").mean(dim=0).sum()
+        loss = self.compiled_loss(s, a, r, s_next, terminated, mask, mask_next)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
         self.updates += 1
         self.update_target()
         return loss.item()
+
+    def td_loss(self, s, a, r, s_next, terminated, mask, mask_next):
+        """``sum_k mean_B (y^k − Q^k(u^k_t, a^k_t))²`` (Huber or squared), ``a``: the head's actions."""
+        y = self.targets(s, a, r, s_next, terminated, mask, mask_next)  # (B, n)
+        q = self.q_online(self.q_online.enrich(s, a))  # (n, B, max K)
+        q_taken = q.gather(-1, a.T[..., None]).squeeze(-1).T  # (B, n): Q^k(u^k_t, a^k_t)
+        td_loss = F.smooth_l1_loss if self.loss == "huber" else F.mse_loss
+        loss = td_loss(q_taken, y, reduction="none").mean(dim=0).sum()
+        return loss
 
     @torch.no_grad()
     def update_target(self):
@@ -1183,6 +1192,9 @@ class Config:
     every run and agent, sees the same episodes."""
     seed: int = 0
     """Seeds the weights, exploration, replay sampling and the training env."""
+    compile: bool = False
+    """Compile the update with ``torch.compile`` (a GPU: CUDA graphs): faster once compiled,
+    after seconds to minutes of compiling; results equal to float rounding, not bit for bit."""
     device: str = "auto"
     """``auto`` (cuda when available), ``cpu`` or ``cuda``."""
 
@@ -1291,7 +1303,8 @@ def make_agent(env, config: Config) -> Agent:
                  lr=config.lr, gamma=config.gamma, tau=config.tau,
                  target_update_every=config.target_update_every, loss=config.loss,
                  device=resolve_device(config.device), seed=config.seed,
-                 shared_torso=config.shared_torso, adam_eps=config.adam_eps, explore=config.explore)
+                 shared_torso=config.shared_torso, adam_eps=config.adam_eps, explore=config.explore,
+                 compile=config.compile)
 
 
 def env_action(space, a):

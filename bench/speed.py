@@ -56,12 +56,16 @@ def matmul_gflops(size=512, repeats=20) -> float:
     return 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
 
 
-def ours(agent_kind, dims, steps):
-    """(env steps/s, updates/s, seconds per update, the agent) for man.Trainer on the maze."""
+def ours(agent_kind, dims, steps, compile=False):
+    """(env steps/s, updates/s, seconds per update, the agent, seconds of the first update)
+    for man.Trainer on the maze; ``compile``: ``--compile``, whose first update compiles."""
     config = man.Config(agent=agent_kind, hidden=HIDDEN, batch_size=BATCH, learning_starts=WARM,
-                        steps=WARM, eval_every=0, eval_episodes=1, device="cpu")
+                        steps=WARM, eval_every=0, eval_episodes=1, device="cpu", compile=compile)
     trainer = man.Trainer(envs.MazeEnv(dims), config, envs.MazeEnv(dims))
     trainer.run()  # fills the buffer: from here on, one update per step
+    start = time.perf_counter()
+    trainer.agent.update(trainer.buffer.sample(BATCH, np.random.default_rng(1)))
+    first_update = time.perf_counter() - start
     trainer.config.steps = WARM + steps
     start = time.perf_counter()
     trainer.run()
@@ -71,7 +75,7 @@ def ours(agent_kind, dims, steps):
     for _ in range(steps // 4):
         trainer.agent.update(batch)
     per_update = (time.perf_counter() - start) / (steps // 4)
-    return env_rate, 1 / per_update, per_update, trainer.agent
+    return env_rate, 1 / per_update, per_update, trainer.agent, first_update
 
 
 def network_ms(dims, repeats=200):
@@ -135,21 +139,23 @@ def main():
     args = parser.parse_args()
     torch.set_num_threads(1)
     steps = 300 if args.quick else 2_000
-    grid = {"man": (2, 6) if args.quick else (2, 4, 6, 8, 10), "dqn": (2, 6) if args.quick else (2, 4, 6, 8),
-            "ddqn": (2, 6) if args.quick else (2, 4, 6, 8)}
+    grid = {("man", False): (2, 6) if args.quick else (2, 4, 6, 8, 10),
+            ("dqn", False): (2, 6) if args.quick else (2, 4, 6, 8), ("ddqn", False): (2, 6) if args.quick else (2, 4, 6, 8),
+            ("man", True): (6,) if args.quick else (2, 6, 10), ("dqn", True): (6,)}  # True: --compile
     gflops = matmul_gflops()
     rows = []
-    for kind, dims_list in grid.items():
+    for (kind, compiled), dims_list in grid.items():
         for dims in dims_list:
-            env_rate, update_rate, per_update, agent = ours(kind, dims, steps)
+            env_rate, update_rate, per_update, agent, first_update = ours(kind, dims, steps, compiled)
             roof = update_flops(agent, BATCH) / (gflops * 1e9)
-            rows.append({"agent": kind, "dims": dims, "env_steps_per_s": round(env_rate, 1),
+            rows.append({"agent": kind + (" --compile" if compiled else ""), "dims": dims,
+                         "first_update_s": round(first_update, 2), "env_steps_per_s": round(env_rate, 1),
                          "updates_per_s": round(update_rate, 1), "ms_per_step": round(1e3 / env_rate, 3),
                          "roofline_ms_per_update": round(roof * 1e3, 4), "update_over_roofline": round(per_update / roof, 1)})
     for dims in (6,) if args.quick else (2, 6):
         rate = sb3(dims, steps)
         if rate is not None:
-            rows.append({"agent": "sb3-dqn", "dims": dims, "env_steps_per_s": round(rate, 1), "updates_per_s": "",
+            rows.append({"agent": "sb3-dqn", "dims": dims, "first_update_s": "", "env_steps_per_s": round(rate, 1), "updates_per_s": "",
                          "ms_per_step": round(1e3 / rate, 3), "roofline_ms_per_update": "", "update_over_roofline": ""})
     report(rows, gflops, args.out)
     for dims in (6,) if args.quick else (2, 6, 10):

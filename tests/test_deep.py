@@ -502,3 +502,15 @@ def test_a_flat_head_that_does_not_fit_is_refused_before_it_is_allocated():
     with pytest.raises(ValueError, match="387,420,489 outputs"):  # the 18-D maze: about 1 TB
         man.Agent(obs_dim=36, nvec=(3,) * 18, agent="dqn", hidden=(128, 128))
     man.Agent(obs_dim=36, nvec=(3,) * 18, agent="man", hidden=(128, 128))  # 3 outputs per head
+
+
+@pytest.mark.parametrize("kind", ["man", "ddqn"])
+def test_a_compiled_update_gives_the_eager_results_within_float_rounding(kind):
+    """--compile: torch.compile of the loss, forward and backward; the tolerance is float32 rounding."""
+    kwargs = dict(obs_dim=6, nvec=(3, 3), agent=kind, hidden=(16, 16), lr=1e-3, seed=2)
+    eager, compiled = man.Agent(**kwargs), man.Agent(**kwargs, compile=True)
+    for batch in batches(6, (3, 3), 12):
+        assert compiled.update(batch) == pytest.approx(eager.update(batch), rel=1e-5, abs=1e-6)
+    for p_eager, p_compiled in zip(params(eager), params(compiled)):
+        torch.testing.assert_close(p_compiled, p_eager, rtol=1e-5, atol=1e-6)
+    assert compiled.greedy(torch.randn(8, 6)).shape == (8, 2 if kind == "man" else 1)
