@@ -10,6 +10,7 @@ The algorithm is in ``man.py``, the environments in ``envs.py``.
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import threading
@@ -18,8 +19,10 @@ import threading
 # handler of the importing program comes back once the imports are done (the last lines of
 # this block); 'man train' then has its own, which checkpoints.
 def _interrupted_while_starting(signum, frame):
-    print("man: interrupted while starting; nothing was written", file=sys.stderr)
-    sys.exit(130)
+    # os._exit, not sys.exit: the signal may come inside torch's C++ import code, through which
+    # an exception cannot unwind (it aborts with a C++ trace); nothing is written yet to lose
+    print("man: interrupted while starting; nothing was written", file=sys.stderr, flush=True)
+    os._exit(130)
 
 
 _STARTING = threading.current_thread() is threading.main_thread()
@@ -36,7 +39,6 @@ import importlib.util
 import itertools
 import json
 import math
-import os
 import platform
 import shutil
 import statistics
