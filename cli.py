@@ -1213,6 +1213,18 @@ def result_line(run_dir: Path) -> str:
     return f"{' · '.join(parts)} · {summary['wall_s']:.0f} s ({record['steps']:,} steps)"
 
 
+def job_ended(progress: Progress, job: Job, code) -> bool:
+    """Print a run's end, its result or why it failed (``code``: the exit code of 'man train',
+    or what went wrong around it), with the last line of its train.log; True if it finished."""
+    folder = RunFolder(job.run_dir)
+    if code == 0 and folder.summary.is_file():
+        progress.console.print(f"[green]✓[/] {job.name}: {result_line(job.run_dir)}")
+        return True
+    last = (folder.log.read_text().strip().splitlines() or [""])[-1] if folder.log.is_file() else ""
+    progress.console.print(f"[red]✗[/] {job.name} failed ({f'exit {code}' if isinstance(code, int) else code}): {last}")
+    return False
+
+
 def run_jobs(jobs: list[Job], workers: int, quiet: bool) -> list[Job]:
     """Run the jobs as 'man train' processes, ``workers`` at a time, by ``cost``, with a
     progress bar per run and one for all; returns the jobs that failed. Each run's output
@@ -1241,12 +1253,8 @@ def run_jobs(jobs: list[Job], workers: int, quiet: bool) -> list[Job]:
                     progress.remove_task(task)
                     progress.advance(overall)
                     del active[name]
-                    if process.returncode == 0 and RunFolder(job.run_dir).summary.is_file():
-                        progress.console.print(f"[green]✓[/] {name}: {result_line(job.run_dir)}")
-                    else:
+                    if not job_ended(progress, job, process.returncode):
                         failed.append(job)
-                        last = (RunFolder(job.run_dir).log.read_text().strip().splitlines() or [""])[-1]
-                        progress.console.print(f"[red]✗[/] {name} failed (exit {process.returncode}): {last}")
                 time.sleep(0.25)
     except KeyboardInterrupt:  # the runs got the Ctrl-C too: each saves a checkpoint and stops
         for process, *_ in active.values():
@@ -1349,13 +1357,8 @@ def run_jobs_on_ray(jobs: list[Job], address: str, cpus: float, gpus: float, wor
                     if job.name in bars:
                         progress.remove_task(bars.pop(job.name))
                     progress.advance(overall)
-                    if code == 0 and RunFolder(job.run_dir).summary.is_file():
-                        progress.console.print(f"[green]✓[/] {job.name}: {result_line(job.run_dir)}")
-                    else:
+                    if not job_ended(progress, job, code):
                         failed.append(job)
-                        log = RunFolder(job.run_dir).log
-                        last = (log.read_text().strip().splitlines() or [""])[-1] if log.is_file() else ""
-                        progress.console.print(f"[red]✗[/] {job.name} failed ({code}): {last}")
                 for job in pending.values():
                     step = RunFolder(job.run_dir).last_step()
                     if step and job.name not in bars:
