@@ -378,6 +378,18 @@ MUTANTS = [
     mutant("flat-q-gamma-ignored", "flat tabular Q-learning's target ignores its γ", "man.py",
            "y = float(reward) + self.gamma * (1 - float(terminated)) * self.q(next_state).max()",
            "y = float(reward) + 1.0 * (1 - float(terminated)) * self.q(next_state).max()", LEARNING),
+    # -- the GPU path and its check --------------------------------------------------------
+    mutant("missing-gpu-blamed-on-the-run", "man eval --device cuda without a GPU says the run does not fit", "cli.py",
+           "        man.Config(device=device).validate()  # a device this machine lacks is not the run's fault",
+           "        pass", "tests/test_cli.py::test_device_cuda_without_a_gpu_is_one_line_and_exit_2"),
+    mutant("gpu-check-relative-to-zero", "gpu_check compares small values relative to themselves", "bench/gpu_check.py",
+           "return ((a - b).abs().max() / a.abs().max().clamp(min=1.0)).item()",
+           "return ((a - b).abs().max() / a.abs().max()).item()", "tests/test_bench.py"),
+    mutant("gpu-check-counts-numbers", "gpu_check counts Python numbers wrapped on the host as ops on the CPU",
+           "bench/gpu_check.py", 'elif any(t.device.type == "cpu" and t.dim() > 0 for t in outputs):',
+           'elif any(t.device.type == "cpu" for t in outputs):', "tests/test_bench.py"),
+    mutant("gpu-check-copy-direction", "gpu_check reads copy_(dst, src) as a copy from dst", "bench/gpu_check.py",
+           "source = args[1] if func is torch.ops.aten.copy_.default else args[0]", "source = args[0]", "tests/test_bench.py"),
 ]
 
 
@@ -482,7 +494,7 @@ def main(argv=None) -> int:
         stale = {}
         with tempfile.TemporaryDirectory() as tmp:
             for m in chosen:
-                copy_checkout(["man.py", "envs.py"], Path(tmp))  # the unmutated sources
+                copy_checkout(sorted({m.file for m in chosen}), Path(tmp))  # the unmutated sources
                 why = apply(m, Path(tmp))
                 if why:
                     stale[m.name] = why
