@@ -6,6 +6,8 @@ Every row trains with one gradient update per env step, batch 32, the same hidde
 Huber loss and a soft target update after every step, from a replay buffer filled first:
 
 - env steps/s: the whole training loop (act, env step, store, sample, update, target update);
+  ``steps_per_s_60k``: the same over a 60k-step run (``man train maze``'s length) with the
+  first update's time added, which with ``--compile`` is the compiling;
 - updates/s: ``Agent.update`` alone on fixed minibatches;
 - roofline: the FLOPs of one update (see :func:`update_flops`) at this CPU's measured matmul
   rate (one thread, as the CLI uses), and how far one measured update is from it.
@@ -31,6 +33,7 @@ import envs
 import man
 
 HIDDEN, BATCH, WARM = (128, 128), 32, 500
+RUN = 60_000  # steps of 'man train maze': the run over which a compile's time is spread
 
 
 def update_flops(agent: man.Agent, batch_size: int) -> float:
@@ -141,7 +144,8 @@ def main():
     steps = 300 if args.quick else 2_000
     grid = {("man", False): (2, 6) if args.quick else (2, 4, 6, 8, 10),
             ("dqn", False): (2, 6) if args.quick else (2, 4, 6, 8), ("ddqn", False): (2, 6) if args.quick else (2, 4, 6, 8),
-            ("man", True): (6,) if args.quick else (2, 6, 10), ("dqn", True): (6,)}  # True: --compile
+            ("man", True): (6,) if args.quick else (6, 2, 10), ("dqn", True): (6,)}  # True: --compile
+    # 6-D compiles first: a later size reuses part of the compiling, so its first update is shorter
     gflops = matmul_gflops()
     rows = []
     for (kind, compiled), dims_list in grid.items():
@@ -150,18 +154,35 @@ def main():
             roof = update_flops(agent, BATCH) / (gflops * 1e9)
             rows.append({"agent": kind + (" --compile" if compiled else ""), "dims": dims,
                          "first_update_s": round(first_update, 2), "env_steps_per_s": round(env_rate, 1),
+                         "steps_per_s_60k": round(RUN / (RUN / env_rate + first_update), 1),
                          "updates_per_s": round(update_rate, 1), "ms_per_step": round(1e3 / env_rate, 3),
                          "roofline_ms_per_update": round(roof * 1e3, 4), "update_over_roofline": round(per_update / roof, 1)})
     for dims in (6,) if args.quick else (2, 6):
         rate = sb3(dims, steps)
         if rate is not None:
-            rows.append({"agent": "sb3-dqn", "dims": dims, "first_update_s": "", "env_steps_per_s": round(rate, 1), "updates_per_s": "",
+            rows.append({"agent": "sb3-dqn", "dims": dims, "first_update_s": "", "env_steps_per_s": round(rate, 1),
+                         "steps_per_s_60k": round(rate, 1), "updates_per_s": "",
                          "ms_per_step": round(1e3 / rate, 3), "roofline_ms_per_update": "", "update_over_roofline": ""})
+    order = list(dict.fromkeys(r["agent"] for r in rows))
+    rows.sort(key=lambda r: (order.index(r["agent"]), r["dims"]))
     report(rows, gflops, args.out)
+    against_sb3(rows)
     for dims in (6,) if args.quick else (2, 6, 10):
         stacked, reference = network_ms(dims)
         print(f"{dims}-D, MAN's {dims} networks, forward and backward on a batch of {BATCH}: stacked (man.QNetworks) "
               f"{stacked:.2f} ms, the plain reference (man.ReferenceQNetworks) {reference:.2f} ms, {reference / stacked:.1f}x")
+
+
+def against_sb3(rows):
+    """MAN at 6-D against Stable-Baselines3 DQN on the flat maze, from the rows of this run."""
+    rate = {(r["agent"], r["dims"]): r for r in rows}
+    if ("sb3-dqn", 6) not in rate:
+        return
+    sb3_rate = rate["sb3-dqn", 6]["env_steps_per_s"]
+    for agent, column, what in (("man", "env_steps_per_s", "eager"), ("man --compile", "env_steps_per_s", "compiled"),
+                                ("man --compile", "steps_per_s_60k", f"compiled, over a {RUN:,}-step run with its compiling")):
+        print(f"6-D: MAN {what} {rate[agent, 6][column]:.0f} env steps/s, "
+              f"{rate[agent, 6][column] / sb3_rate:.2f}x Stable-Baselines3 DQN's {sb3_rate:.0f}")
 
 
 def report(rows, gflops, out: Path):
