@@ -869,6 +869,10 @@ def load_agent(run_dir: Path, record: dict, state: dict, env, device: str) -> tu
     """A run's settings and its agent for ``env``, from its config.json (``record``) and weights
     (``state``), as :meth:`RunFolder.read` gives them."""
     try:
+        man.Config(device=device).validate()  # a device this machine lacks is not the run's fault
+    except ValueError as error:
+        fail(str(error))
+    try:
         config = man.Config(**{**recorded_settings(record), "device": device})
         config.validate()
         agent = man.make_agent(env, config)

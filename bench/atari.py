@@ -45,10 +45,11 @@ def env_alone(game, steps):
     return steps / (time.perf_counter() - start)
 
 
-def agent_rates(game, agent, shared_torso, steps, device):
-    """(acting steps/s, training steps/s, ms per update, bytes per transition)."""
+def agent_rates(game, agent, shared_torso, steps, device, compile=False):
+    """(acting steps/s, training steps/s, ms per update, bytes per transition, seconds of the
+    first update: with ``compile``, the compiling)."""
     config = man.Config.atari(agent=agent, shared_torso=shared_torso, steps=WARM + steps + 1, learning_starts=WARM,
-                              buffer_size=10_000, eval_every=0, eval_episodes=1, device=device)
+                              buffer_size=10_000, eval_every=0, eval_episodes=1, device=device, compile=compile)
     env, eval_env = gym.make("man/Atari-v0", game=game), gym.make("man/Atari-v0", game=game, training=False)
     trainer = man.Trainer(env, config, eval_env)
     trainer.run(stop=lambda: trainer.step >= WARM)  # fills the buffer; stopped, so no evaluation
@@ -60,6 +61,9 @@ def agent_rates(game, agent, shared_torso, steps, device):
         if terminated or truncated:
             obs, _ = eval_env.reset()
     acting = steps / (time.perf_counter() - start)
+    start = time.perf_counter()
+    trainer.agent.update(trainer.buffer.sample(32, np.random.default_rng(1)))  # compiles, with --compile
+    first_update = time.perf_counter() - start
     # training: from here on every 4th step updates (ε as scheduled: about 1 this early)
     start = time.perf_counter()
     trainer.run(stop=lambda: trainer.step >= WARM + steps)
@@ -70,7 +74,7 @@ def agent_rates(game, agent, shared_torso, steps, device):
     for _ in range(10):
         trainer.agent.update(batch)
     per_update = (time.perf_counter() - start) / 10
-    return acting, training, per_update * 1e3, man.buffer_bytes(trainer.buffer) / trainer.buffer.capacity
+    return acting, training, per_update * 1e3, man.buffer_bytes(trainer.buffer) / trainer.buffer.capacity, first_update
 
 
 def main():
@@ -92,7 +96,7 @@ def main():
     table.add_row("env alone (random actions)", f"{env_alone(args.game, args.steps):.0f}", "", "")
     for label, agent, shared in (("MAN, a CNN per sub-action", "man", False), ("MAN, shared torso", "man", True),
                                  ("DQN", "dqn", False)):
-        acting, training, per_update, per_transition = agent_rates(args.game, agent, shared, args.steps, args.device)
+        acting, training, per_update, per_transition, _ = agent_rates(args.game, agent, shared, args.steps, args.device)
         table.add_row(label, f"{acting:.0f}", f"{training:.1f}", f"{per_update:.0f}")
     Console(width=120).print(table)
     capacity = man.Config.atari().buffer_size

@@ -1,7 +1,12 @@
-"""bench/speed.py's FLOP count of one update, by hand on tiny networks (no timing here)."""
+"""What bench/ computes that can be checked without timing: speed.py's FLOP count of one update,
+gpu_check.py's comparison and device audit, and gpu_check.py run on the CPU."""
 
 import importlib.util
+import math
 from pathlib import Path
+
+import pytest
+import torch
 
 import man
 
@@ -18,3 +23,50 @@ def test_update_flops_by_hand():
     # DQN, one head over 9 joint actions: layers (1, 2, 4) and (1, 4, 9); no greedy chain
     agent = man.Agent(obs_dim=2, nvec=(3, 3), agent="dqn", hidden=(4,))
     assert speed.update_flops(agent, 32) == 4 * 2 * 32 * (2 * 4 + 4 * 9)
+
+
+gpu_spec = importlib.util.spec_from_file_location("gpu_check", Path(__file__).resolve().parent.parent / "bench" / "gpu_check.py")
+gpu_check = importlib.util.module_from_spec(gpu_spec)
+gpu_spec.loader.exec_module(gpu_check)
+
+
+def test_relative_difference_by_hand():
+    a, b = torch.tensor([[2.0, -math.inf], [-4.0, 1.0]]), torch.tensor([[2.5, -math.inf], [-4.0, 1.0]])
+    assert gpu_check.relative(a, b) == 0.5 / 4.0  # the largest gap over the largest |a|
+    assert gpu_check.relative(torch.tensor([0.1]), torch.tensor([0.3])) == pytest.approx(0.2)  # over at least 1
+    assert gpu_check.relative(a, torch.zeros(2, 2)) == math.inf  # -inf where the other is finite
+
+
+def test_the_device_audit_sorts_host_ops_from_copies_to_the_device():
+    # the meta device stands in for a GPU: its tensors are not on the host
+    with gpu_check.DeviceAudit() as audit:
+        x = torch.ones(3).to("meta")  # made on the host, then one copy to the device
+        torch.empty(3, device="meta").copy_(torch.zeros(3))  # copy_(dst, src): a second one
+        (x * 2 + 1).sum()  # on the device
+        torch.arange(4) * 3  # on the host: arange and mul
+        torch.scalar_tensor(2.0)  # a number wrapped for a device op: not counted
+    assert audit.to_device == 2 and audit.to_host == 0
+    assert audit.host_ops == {"aten.ones.default": 1, "aten.zeros.default": 1, "aten.arange.default": 1, "aten.mul.Tensor": 1}
+
+
+def test_the_gpu_check_runs_on_the_cpu_and_without_a_gpu_exits_2(capsys):
+    assert gpu_check.main(["--device", "cpu", "--envs", "maze", "--agents", "man,ddqn", "--steps", "100",
+                           "--no-throughput"]) == 0
+    out = capsys.readouterr().out
+    assert "command line (man train on cpu, man eval on the CPU, resume on cpu): ok" in out
+    assert out.count("maze") >= 2 and "all checks passed" in out
+    if not torch.cuda.is_available():
+        assert gpu_check.main(["--device", "cuda"]) == 2
+        assert "torch sees no CUDA device" in capsys.readouterr().out
+
+
+def test_the_gpu_check_reports_a_part_that_raises_and_goes_on(capsys, monkeypatch):
+    def broken(*args):
+        raise RuntimeError("CUDA error: an illegal memory access was encountered\nsecond line")
+
+    monkeypatch.setattr(gpu_check, "training", broken)
+    assert gpu_check.main(["--device", "cpu", "--envs", "maze,nowhere", "--agents", "man", "--no-cli"]) == 1
+    out = capsys.readouterr().out
+    assert "FAILED maze man: raised RuntimeError at gpu_check.py:" in out
+    assert "an illegal memory access was encountered" in out and "second line" not in out
+    assert "FAILED nowhere man: raised ValueError at gpu_check.py:" in out and "2 checks failed" in out

@@ -262,6 +262,19 @@ def test_bad_eval_input_is_one_line_and_exit_2(problem, run_dir, tmp_path):
     assert "Traceback" not in result.output and len(result.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without a GPU")
+def test_device_cuda_without_a_gpu_is_one_line_and_exit_2(run_dir, tmp_path):
+    for args in (("train", "maze", "--device", "cuda", "--out", tmp_path / "run", *SHORT),
+                 ("eval", run_dir, "--device", "cuda"),
+                 ("compare", "maze", "--dims", 2, "--device", "cuda", "--out", tmp_path / "compare")):
+        result = man_(*args)
+        assert result.exit_code == 2, result.output
+        assert result.stderr.strip().splitlines() == [
+            f"root {args[0]}: error: device cuda was asked for, but torch sees no CUDA device"
+            + (" (in the options of the runs)" if args[0] == "compare" else "") + f" (see 'root {args[0]} --help')"]
+    assert not (tmp_path / "run").exists() and not (tmp_path / "compare").exists()
+
+
 def test_same_seed_gives_bitwise_identical_runs_on_cpu(tmp_path):
     def run(name, seed):
         out = tmp_path / name
