@@ -891,16 +891,21 @@ class TrainedRun(NamedTuple):
     record: dict  # the run's config.json
 
 
-def open_run(run_dir: Path, policy: str = "final", device: str = "cpu", render_mode: str | None = None) -> TrainedRun:
+def open_run(run_dir: Path, policy: str = "final", device: str = "cpu") -> TrainedRun:
     """The agent of a run folder with the weights of ``policy`` ('final': model.pt, 'best':
     best.pt), its evaluation env and its settings; a usage error says what is missing or does
     not fit."""
     folder = RunFolder(run_dir)
     record, state = folder.read(folder.weights(policy))
-    kwargs = eval_env_kwargs(record["env"], record["env_kwargs"])
-    env = make_env(record["env_id"], kwargs if render_mode is None else {**kwargs, "render_mode": render_mode})
+    env = evaluation_env(record)
     config, agent = load_agent(Path(run_dir), record, state, env, device)
     return TrainedRun(agent, env, config, record)
+
+
+def evaluation_env(record: dict, render_mode: str | None = None) -> gym.Env:
+    """The evaluation env of the run whose config.json is ``record``."""
+    kwargs = eval_env_kwargs(record["env"], record["env_kwargs"])
+    return make_env(record["env_id"], kwargs if render_mode is None else {**kwargs, "render_mode": render_mode})
 
 
 def load(run_dir: str | Path, policy: str = "final", device: str = "cpu") -> TrainedRun:
@@ -933,7 +938,8 @@ def eval_run(
     if save_images:
         if "rgb_array" not in env.metadata.get("render_modes", ()):
             fail(f"--save-images: {record['env']} does not render images")
-        agent, env, config, record = open_run(run_dir, plain(policy), device, render_mode="rgb_array")
+        env.close()
+        env = evaluation_env(record, render_mode="rgb_array")  # the same env, drawing its frames
     images = run_dir / "images"
     if save_images:
         images.mkdir(exist_ok=True)
