@@ -115,7 +115,7 @@ def make_envs(name: str, game: str):
 def minibatches(env, config: man.Config, count: int, held: int):
     """``count`` minibatches from a random run of the env on the CPU, and ``held`` observations."""
     warm = dataclasses.replace(config, steps=max(config.batch_size, held) + 50, learning_starts=10**9,
-                                   eval_every=0, checkpoint_every=0, device="cpu")
+                               eval_every=0, checkpoint_every=0, device="cpu")
     trainer = man.Trainer(env, warm, env)
     trainer.run(stop=lambda: trainer.step >= warm.steps)  # random actions (ε = 1), no update
     rng = np.random.default_rng(0)
@@ -179,7 +179,7 @@ def off_device(agent: man.Agent, device: str) -> list[str]:
 def training(env, eval_env, config: man.Config, device: str, steps: int) -> tuple[float, float]:
     """(agent steps/s, last loss) of ``man.Trainer`` on the device for ``steps`` steps."""
     config = dataclasses.replace(config, steps=steps, learning_starts=min(config.learning_starts, steps // 3),
-                                     eval_every=0, eval_episodes=1, checkpoint_every=0, device=device)
+                                 eval_every=0, eval_episodes=1, checkpoint_every=0, device=device)
     trainer = man.Trainer(env, config, eval_env)
     start = time.perf_counter()
     trainer.run(stop=lambda: trainer.step >= steps)  # stopped at the end: no final evaluation
