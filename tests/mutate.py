@@ -388,6 +388,10 @@ MUTANTS = [
     mutant("gpu-check-counts-numbers", "gpu_check counts Python numbers wrapped on the host as ops on the CPU",
            "bench/gpu_check.py", 'elif any(t.device.type == "cpu" and t.dim() > 0 for t in outputs):',
            'elif any(t.device.type == "cpu" for t in outputs):', "tests/test_bench.py"),
+    mutant("ray-no-retries", "a Ray task whose worker or node dies is not retried", "cli.py",
+           "RAY_RETRIES = 3  # attempts", "RAY_RETRIES = 0  # attempts", "tests/test_ray.py"),
+    mutant("ray-retry-starts-afresh", "a retried Ray task starts its run from step 0, not from the checkpoint", "cli.py",
+           "    job = resumed(job)\n    folder = RunFolder(job.run_dir)", "    folder = RunFolder(job.run_dir)", "tests/test_ray.py"),
     mutant("gpu-check-copy-direction", "gpu_check reads copy_(dst, src) as a copy from dst", "bench/gpu_check.py",
            "source = args[1] if func is torch.ops.aten.copy_.default else args[0]", "source = args[0]", "tests/test_bench.py"),
 ]

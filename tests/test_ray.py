@@ -1,5 +1,6 @@
 """``man compare --ray`` on a real local Ray cluster (the ray extra; skipped without it): the
-same results as a local comparison, and a run whose worker is killed resumes from its checkpoint."""
+same results as a local comparison, and a run whose worker is killed, or whose node is lost,
+resumes from its checkpoint."""
 
 import csv
 import json
@@ -73,6 +74,36 @@ def test_a_run_whose_ray_worker_is_killed_resumes_and_ends_as_the_uninterrupted_
     assert "wall_s_resumed" in summary  # the retried task resumed from the checkpoint, it did not start afresh
     assert (run_dir / "metrics.csv").read_bytes() == (tmp_path / "local" / "maze-2d-man-s0" / "metrics.csv").read_bytes()
     assert not Path(f"/proc/{train}").exists() or b"zombie" in Path(f"/proc/{train}/status").read_bytes().lower()
+
+
+def test_a_run_whose_node_is_lost_resumes_on_another_node_and_ends_as_the_uninterrupted_run(tmp_path):
+    """A cluster of three raylets on this machine (Ray's own ``cluster_utils.Cluster``): a head
+    without CPUs and two nodes of one CPU each. The node that runs the task is killed whole."""
+    from ray._private import ray_constants
+    from ray.cluster_utils import Cluster
+
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0})
+    try:
+        nodes = [cluster.add_node(num_cpus=1) for _ in range(2)]
+        cluster.wait_for_nodes()
+        args = ["--agents", "man", "--steps", 6000, "--eval-every", 1000, "--checkpoint-every", 500]
+        reference = compare(*args, out=tmp_path / "local")
+        process = compare(*args, "--ray", cluster.address, out=tmp_path / "ray")
+        run_dir = (tmp_path / "ray" / "maze-2d-man-s0").resolve()
+        deadline = time.time() + 300
+        while not (run_dir / "checkpoint.pt").exists():
+            assert process.poll() is None and time.time() < deadline, process.communicate()
+            time.sleep(0.05)
+        _, worker = process_of(run_dir)
+        raylet = int(Path(f"/proc/{worker}/stat").read_text().rsplit(")", 1)[1].split()[1])  # the worker's parent
+        [node] = [n for n in nodes if n.all_processes[ray_constants.PROCESS_TYPE_RAYLET][0].process.pid == raylet]
+        cluster.remove_node(node, allow_graceful=False)  # the node is lost: its raylet and workers killed
+        finished(process)
+        finished(reference)
+    finally:
+        cluster.shutdown()
+    assert "wall_s_resumed" in json.loads((run_dir / "summary.json").read_text())  # resumed on the other node
+    assert (run_dir / "metrics.csv").read_bytes() == (tmp_path / "local" / "maze-2d-man-s0" / "metrics.csv").read_bytes()
 
 
 def test_ctrl_c_on_the_driver_stops_the_runs_at_a_checkpoint_and_the_same_command_goes_on(tmp_path):
