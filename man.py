@@ -366,7 +366,7 @@ def greedy_chain(q, s):
     """The greedy chain ``A^k = argmax_a Q^k((s, A^1, ..., A^{k-1}), a)``, k = 1..n, one
     sub-action after another (Algorithm 1's argmax line). ``q``: :class:`ReferenceQNetworks`;
     ``s``: (B, D). Returns (B, n) long. (The agent's fast twin: :meth:`Agent.chain`.)"""
-    A = torch.zeros((s.shape[0], len(q.nvec)), dtype=torch.long)
+    A = torch.zeros((s.shape[0], len(q.nvec)), dtype=torch.long, device=s.device)
     for k in range(len(q.nvec)):
         A[:, k] = q(k, s, A).argmax(dim=-1)  # u^k reads A^1..A^{k-1} only
     return A
