@@ -57,15 +57,20 @@ def process_of(run_dir: Path) -> tuple[int, int]:
     raise AssertionError(f"no process writes {run_dir}")
 
 
+def wait_for_a_checkpoint(process, run_dir: Path, timeout=300):
+    """Until the run under way writes its first checkpoint.pt; the comparison must still run."""
+    deadline = time.time() + timeout
+    while not (run_dir / "checkpoint.pt").exists():
+        assert process.poll() is None and time.time() < deadline, process.communicate()
+        time.sleep(0.05)
+
+
 def test_a_run_whose_ray_worker_is_killed_resumes_and_ends_as_the_uninterrupted_run(tmp_path):
     args = ["--agents", "man", "--steps", 6000, "--eval-every", 1000, "--checkpoint-every", 500]
     reference = compare(*args, out=tmp_path / "local")
     process = compare(*args, "--ray", "local", "--jobs", 1, out=tmp_path / "ray")
     run_dir = (tmp_path / "ray" / "maze-2d-man-s0").resolve()
-    deadline = time.time() + 300
-    while not (run_dir / "checkpoint.pt").exists():
-        assert process.poll() is None and time.time() < deadline, process.communicate()
-        time.sleep(0.05)
+    wait_for_a_checkpoint(process, run_dir)
     train, worker = process_of(run_dir)
     os.kill(worker, signal.SIGKILL)  # the Ray worker dies, and the run with it
     finished(process)
@@ -90,10 +95,7 @@ def test_a_run_whose_node_is_lost_resumes_on_another_node_and_ends_as_the_uninte
         reference = compare(*args, out=tmp_path / "local")
         process = compare(*args, "--ray", cluster.address, out=tmp_path / "ray")
         run_dir = (tmp_path / "ray" / "maze-2d-man-s0").resolve()
-        deadline = time.time() + 300
-        while not (run_dir / "checkpoint.pt").exists():
-            assert process.poll() is None and time.time() < deadline, process.communicate()
-            time.sleep(0.05)
+        wait_for_a_checkpoint(process, run_dir)
         _, worker = process_of(run_dir)
         raylet = int(Path(f"/proc/{worker}/stat").read_text().rsplit(")", 1)[1].split()[1])  # the worker's parent
         [node] = [n for n in nodes if n.all_processes[ray_constants.PROCESS_TYPE_RAYLET][0].process.pid == raylet]
@@ -110,10 +112,7 @@ def test_ctrl_c_on_the_driver_stops_the_runs_at_a_checkpoint_and_the_same_comman
     args = ["--agents", "man", "--steps", 20000, "--eval-every", 0, "--checkpoint-every", 1000, "--ray", "local", "--jobs", 1]
     process = compare(*args, out=tmp_path / "ray")
     run_dir = (tmp_path / "ray" / "maze-2d-man-s0").resolve()
-    deadline = time.time() + 300
-    while not (run_dir / "checkpoint.pt").exists():
-        assert process.poll() is None and time.time() < deadline, process.communicate()
-        time.sleep(0.05)
+    wait_for_a_checkpoint(process, run_dir)
     process.send_signal(signal.SIGINT)
     _, err = process.communicate(timeout=180)
     assert process.returncode == 130 and "interrupted; 1 runs unfinished" in err, err[-2000:]
