@@ -869,7 +869,7 @@ def load_agent(run_dir: Path, record: dict, state: dict, env, device: str) -> tu
     """A run's settings and its agent for ``env``, from its config.json (``record``) and weights
     (``state``), as :meth:`RunFolder.read` gives them."""
     try:
-        man.Config(device=device).validate()  # a device this machine lacks is not the run's fault
+        man.check_device(device)  # a device this machine lacks is not the run's fault
     except ValueError as error:
         fail(str(error))
     try:
@@ -987,7 +987,7 @@ def table_i_score(run_dir: Path, record: dict, policy: str, episodes: int, devic
         kept = json.loads(cache.read_text())
         if kept.get("protocol") == protocol:
             return kept["mean_normalized_score"]
-    env = make_env(record["env_id"], protocol["eval_env_kwargs"])
+    env = evaluation_env(record)
     _, agent = load_agent(run_dir, *folder.read(weights), env, device)
     task = progress.add_task(f"{run_dir.name}: {WEIGHTS[policy]}", total=episodes)
     evaluation = man.evaluate(agent, env, episodes, REPORT_SEED, TABLE_I_EPSILON,
@@ -1235,6 +1235,12 @@ def job_ended(progress: Progress, job: Job, code) -> bool:
     return False
 
 
+def runs_progress(quiet: bool) -> Progress:
+    """The display of 'man compare': a bar per run under way and one for all."""
+    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TimeRemainingColumn(), console=console, disable=quiet)
+
+
 def run_jobs(jobs: list[Job], workers: int, quiet: bool) -> list[Job]:
     """Run the jobs as 'man train' processes, ``workers`` at a time, by ``cost``, with a
     progress bar per run and one for all; returns the jobs that failed. Each run's output
@@ -1242,8 +1248,7 @@ def run_jobs(jobs: list[Job], workers: int, quiet: bool) -> list[Job]:
     pending = deque(sorted(jobs, key=lambda job: -job.cost))
     active: dict[str, tuple] = {}  # name -> (process, task, log file, job)
     failed = []
-    progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                        TimeRemainingColumn(), console=console, disable=quiet)
+    progress = runs_progress(quiet)
     overall = progress.add_task("runs", total=len(jobs))
     command = [sys.executable, str(Path(__file__).resolve()), "train"]  # this very man, whatever the cwd
     try:
@@ -1350,8 +1355,7 @@ def run_jobs_on_ray(jobs: list[Job], address: str, cpus: float, gpus: float, wor
     task = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=RAY_RETRIES)(module.train_task)
     pending = {task.remote(module.Job(*job)): job for job in sorted(jobs, key=lambda job: -job.cost)}
     failed = []
-    progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                        TimeRemainingColumn(), console=console, disable=quiet)
+    progress = runs_progress(quiet)
     overall = progress.add_task("runs on Ray", total=len(jobs))
     bars: dict[str, object] = {}  # the runs under way: the first that wrote a metrics.csv row
     try:

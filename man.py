@@ -1259,10 +1259,15 @@ class Config:
         for name in ("eps_start", "eps_end", "eval_epsilon"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} must be in [0, 1], not {getattr(self, name)}")
-        if self.device not in ("auto", "cpu") and not self.device.startswith("cuda"):
-            raise ValueError(f"device must be auto, cpu or cuda[:N], not {self.device!r}")
-        if self.device.startswith("cuda") and not torch.cuda.is_available():
-            raise ValueError("device cuda was asked for, but torch sees no CUDA device")
+        check_device(self.device)
+
+
+def check_device(device: str):
+    """Raise ValueError unless ``device`` is auto, cpu or cuda[:N] and, for cuda, torch sees one."""
+    if device not in ("auto", "cpu") and not device.startswith("cuda"):
+        raise ValueError(f"device must be auto, cpu or cuda[:N], not {device!r}")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError("device cuda was asked for, but torch sees no CUDA device")
 
 
 def resolve_device(device: str) -> str:

@@ -275,7 +275,7 @@ def main(argv=None) -> int:
     console = Console(width=150)
     if args.device != "cpu":
         try:
-            man.Config(device=args.device).validate()
+            man.check_device(args.device)
         except ValueError as error:
             console.print(f"gpu_check: {error} (torch {torch.__version__}); nothing to check", highlight=False)
             return 2

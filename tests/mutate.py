@@ -380,7 +380,7 @@ MUTANTS = [
            "y = float(reward) + 1.0 * (1 - float(terminated)) * self.q(next_state).max()", LEARNING),
     # -- the GPU path and its check --------------------------------------------------------
     mutant("missing-gpu-blamed-on-the-run", "man eval --device cuda without a GPU says the run does not fit", "cli.py",
-           "        man.Config(device=device).validate()  # a device this machine lacks is not the run's fault",
+           "        man.check_device(device)  # a device this machine lacks is not the run's fault",
            "        pass", "tests/test_cli.py::test_device_cuda_without_a_gpu_is_one_line_and_exit_2"),
     mutant("gpu-check-relative-to-zero", "gpu_check compares small values relative to themselves", "bench/gpu_check.py",
            "return ((a - b).abs().max() / a.abs().max().clamp(min=1.0)).item()",
