@@ -26,6 +26,7 @@ def run_tabular(agent, env, episodes):
 
 
 def greedy_success(agent, env):
+    """1.0 if the greedy policy reaches the target from the env's start, else 0.0."""
     obs, _ = env.reset()
     while True:
         obs, _, terminated, truncated, info = env.step(agent.act(tuple(obs), explore=False))
@@ -33,31 +34,45 @@ def greedy_success(agent, env):
             return info["is_success"]
 
 
+def tabular_2d(make_agent, seed=0):
+    """300 ε-greedy episodes on a 6 x 6 maze from (0, 0) to (5, 4); the greedy success (0 or 1)."""
+    env = envs.MazeEnv(2, size=6, max_steps=30, start=(0, 0), target=(5, 4))
+    agent = make_agent(seed)
+    run_tabular(agent, env, 300)
+    return float(greedy_success(agent, env))
+
+
+def tabular_maq(target):
+    return lambda seed: man.TabularMAQ((3, 3), alpha=0.5, gamma=0.99, epsilon=0.2, target=target, seed=seed)
+
+
+def tabular_q(seed):
+    return man.TabularQ((3, 3), alpha=0.5, gamma=0.99, epsilon=0.2, seed=seed)
+
+
 @pytest.mark.parametrize("target", ["paper", "chain"])
 def test_tabular_maq_solves_a_2d_maze(target):
     """Not the ``code`` reading: it bootstraps Q^1 from Q^2 at s_{t+1} with the transition's own
     a^1, which is not the greedy chain, and here it fails 4 seeds in 5 after 300 and 3000
     episodes (measured; the tabular/ experiments study why)."""
-    env = envs.MazeEnv(2, size=6, max_steps=30, start=(0, 0), target=(5, 4))
-    agent = man.TabularMAQ((3, 3), alpha=0.5, gamma=0.99, epsilon=0.2, target=target, seed=0)
-    run_tabular(agent, env, 300)
-    assert greedy_success(agent, env)
+    assert tabular_2d(tabular_maq(target), seed=0) == 1.0
 
 
 def test_flat_tabular_q_solves_a_2d_maze():
-    env = envs.MazeEnv(2, size=6, max_steps=30, start=(0, 0), target=(5, 4))
-    agent = man.TabularQ((3, 3), alpha=0.5, gamma=0.99, epsilon=0.2, seed=0)
-    run_tabular(agent, env, 300)
-    assert greedy_success(agent, env)
+    assert tabular_2d(tabular_q, seed=0) == 1.0
 
 
-def learn_sparse_maze_from_random_transitions(agent):
+def learn_sparse_maze_from_random_transitions(agent, seed=0):
     """10k transitions of the uniform policy from uniform cells of a goal-only-reward 6 x 6 maze
     (+100 at the target (5, 4), −10 off the grid, 0 otherwise); the greedy success from every cell."""
     env = envs.MazeEnv(2, size=6, max_steps=30, target=(5, 4), reward="sparse")
-    for transition in _common.random_transitions(env, 10_000, np.random.default_rng(0)):
+    for transition in _common.random_transitions(env, 10_000, np.random.default_rng(seed)):
         agent.update(*transition)
     return _common.greedy_success(agent, env)
+
+
+SPARSE_TABULAR = {"chain": lambda gamma: man.TabularMAQ((3, 3), 0.5, gamma, 0.0, "chain"),
+                  "q": lambda gamma: man.TabularQ((3, 3), 0.5, gamma, 0.0)}
 
 
 def test_tabular_learning_on_a_sparse_maze_needs_the_bootstrap():
@@ -65,16 +80,16 @@ def test_tabular_learning_on_a_sparse_maze_needs_the_bootstrap():
     walls, so γ = 0 succeeds from few cells (measured: 0.14); γ = 0.99 from every one. The
     chain reading and flat Q-learning are off-policy; the paper reading under this uniform
     behaviour is not (its bias, tabular/convergence.py) and is left out."""
-    for make in (lambda g: man.TabularMAQ((3, 3), 0.5, g, 0.0, "chain"), lambda g: man.TabularQ((3, 3), 0.5, g, 0.0)):
+    for make in SPARSE_TABULAR.values():
         assert learn_sparse_maze_from_random_transitions(make(0.99)) == 1.0
         assert learn_sparse_maze_from_random_transitions(make(0.0)) <= 0.3
 
 
-def deep_sparse_maze(target="paper", gamma=0.99, agent="man"):
+def deep_sparse_maze(target="paper", gamma=0.99, agent="man", seed=0):
     """Random starts, a fixed target (2, 7) on a 10 x 10 grid, goal-only reward, 6k steps."""
     make = lambda: envs.MazeEnv(2, size=10, max_steps=30, target=(2, 7), reward="sparse")  # noqa: E731
     return man.train(make, agent=agent, target=target, gamma=gamma, steps=6_000, eval_every=0, eval_episodes=100,
-                     learning_starts=500, eps_decay_steps=3_000, hidden=(64, 64), lr=1e-3, seed=0).final
+                     learning_starts=500, eps_decay_steps=3_000, hidden=(64, 64), lr=1e-3, seed=seed).final
 
 
 @pytest.mark.parametrize("target", ["paper", "chain"])
@@ -88,20 +103,24 @@ def test_deep_man_without_bootstrapping_fails_the_sparse_maze():
     assert deep_sparse_maze("paper", gamma=0.0).success_rate <= 0.6
 
 
+def small_2d_maze(agent="man", seed=0) -> man.Evaluation:
+    """Random start and target on a 7 x 7 grid, 6k steps; 100 held-out episodes."""
+    return man.train(lambda: envs.MazeEnv(2, size=7, max_steps=20), agent=agent, steps=6_000,
+                     eval_every=0, eval_episodes=100, learning_starts=500, eps_decay_steps=3_000,
+                     hidden=(64, 64), lr=1e-3, seed=seed).final
+
+
 def test_deep_man_solves_a_small_2d_maze():
-    """Random start and target on a 7 x 7 grid; greedy success over 100 held-out episodes.
-    A budget of its own: lr 1e-3 learns this small maze within 6k steps, the default 1e-4
-    (chosen for 30k steps on larger mazes) does not."""
-    result = man.train(lambda: envs.MazeEnv(2, size=7, max_steps=20), agent="man", steps=6_000,
-                       eval_every=0, eval_episodes=100, learning_starts=500, eps_decay_steps=3_000,
-                       hidden=(64, 64), lr=1e-3, seed=0)
-    assert result.final.success_rate >= 0.9, result.final
+    """Greedy success over 100 held-out episodes. A budget of its own: lr 1e-3 learns this
+    small maze within 6k steps, the default 1e-4 (chosen for 30k steps on larger mazes) does not."""
+    final = small_2d_maze("man", seed=0)
+    assert final.success_rate >= 0.9, final
 
 
-def maze_3d(config: man.Config, obs: str) -> man.Evaluation:
-    """The paper's 3-D maze (20 cells per axis, random start and target), 16k steps, seed 0."""
+def maze_3d(config: man.Config, obs: str, seed=0) -> man.Evaluation:
+    """The paper's 3-D maze (20 cells per axis, random start and target), 16k steps."""
     settings = dataclasses.asdict(config)
-    return man.train(lambda: envs.MazeEnv(3, obs=obs), **{**settings, "steps": 16_000, "eval_every": 0}).final
+    return man.train(lambda: envs.MazeEnv(3, obs=obs), **{**settings, "steps": 16_000, "eval_every": 0, "seed": seed}).final
 
 
 def test_the_maze_defaults_solve_a_3d_maze():
@@ -115,12 +134,12 @@ def test_the_papers_gamma_and_observation_do_not_solve_it_in_that_budget():
     assert maze_3d(man.Config(), "paper").success_rate <= 0.7
 
 
-def coupled(agent, max_moving):
+def coupled(agent, max_moving, seed=0):
     """A 2-D maze of 5 x 5 cells, in which at most ``max_moving`` axes move per step (None: the
-    paper's maze); MAN with the chain reading, or branch; 6k steps, seed 0."""
+    paper's maze); MAN with the chain reading, or branch; 6k steps."""
     return man.train(lambda: envs.MazeEnv(2, size=5, max_steps=20, obs="relative", max_moving=max_moving),
                      agent=agent, target="chain", steps=6_000, eval_every=0, gamma=0.5, hidden=(64, 64), lr=1e-3,
-                     learning_starts=500, eps_decay_steps=3_000, seed=0).final.success_rate
+                     learning_starts=500, eps_decay_steps=3_000, seed=seed).final.success_rate
 
 
 def test_man_coordinates_coupled_sub_actions_that_independent_heads_cannot():
