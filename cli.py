@@ -40,6 +40,7 @@ import itertools
 import json
 import math
 import platform
+import re
 import shutil
 import statistics
 import subprocess
@@ -49,6 +50,7 @@ from pathlib import Path
 from typing import Callable, NamedTuple
 
 import gymnasium as gym
+import numpy as np
 import torch
 import typer
 from rich.console import Console, Group
@@ -66,6 +68,7 @@ if _STARTING:
     signal.signal(signal.SIGINT, _previous_sigint)
 
 MAZE, ATARI, ALGORITHM, RUN = "Maze (--dims, --size, --max-steps)", "Atari (--game)", "Algorithm", "Run"
+BOX = "A gymnasium id with a Box action (--bins)"
 RUN_FILES = ("config.json", "metrics.csv", "eval.csv", "summary.json", "model.pt", "best.pt", "curve.png", "checkpoint.pt")
 
 
@@ -147,7 +150,8 @@ def parse_hidden(text: str) -> tuple[int, ...]:
 
 
 # the optional packages of each extra of pyproject.toml, by the module a missing one is
-EXTRAS = {"pybullet": "stack", "ale_py": "atari", "cv2": "atari", "tensorboard": "tensorboard", "ray": "ray"}
+EXTRAS = {"pybullet": "stack", "ale_py": "atari", "cv2": "atari", "tensorboard": "tensorboard", "ray": "ray",
+          envs.LOCOMOTION_PACKAGE: "locomotion"}
 NEEDS_EXTRA = {envs.ENVS["stack"]: "stack", envs.ENVS["atari"]: "atari"}  # the envs that need one
 
 
@@ -157,13 +161,21 @@ def pip_hint(extra: str) -> str:
 
 def make_env(env_id: str, env_kwargs: dict):
     """``gymnasium.make`` with the errors a person can fix turned into usage errors."""
+    name = env_kwargs["env"] if env_id == DISCRETIZED else env_id  # what was typed
+    if ":" in name and "" not in sys.path and os.getcwd() not in sys.path:
+        sys.path.insert(0, os.getcwd())  # 'module:Env-v0' imports module from here, as python -m would
     try:
-        return gym.make(env_id, **env_kwargs)
+        envs.register(name)
+        env = gym.make(env_id, **env_kwargs)
     except (ModuleNotFoundError, gym.error.DependencyNotInstalled) as error:
         extra = EXTRAS.get(getattr(error, "name", None)) or NEEDS_EXTRA.get(env_id)
-        fail(f"cannot make env {env_id!r}: {error}" + (f"; {pip_hint(extra)}" if extra else ""))
+        fail(f"cannot make env {name!r}: {error}" + (f"; {pip_hint(extra)}" if extra else ""))
     except (gym.error.Error, ImportError, ValueError, TypeError) as error:
-        fail(f"cannot make env {env_id!r}: {error}")
+        fail(f"cannot make env {name!r}: {error}")
+    if isinstance(env.action_space, gym.spaces.Box):
+        fail(f"{name} has a continuous action space, {env.action_space}: add --bins K to discretise each "
+             "dimension into K values (the locomotion benchmark: --bins 5)")
+    return env
 
 
 # The env options of each short name, and the settings it trains with by default, given its
@@ -171,8 +183,11 @@ def make_env(env_id: str, env_kwargs: dict):
 # shaped reward; the sparse maze, where only bootstrapping carries the reward back, keeps the
 # general defaults (γ 0.99), as does any other gymnasium id.
 ENV_OPTIONS = {"maze": ("dims", "size", "max_steps", "obs", "reward", "max_moving"), "stack": (), "atari": ("game",)}
-ENV_DEFAULTS = {"maze": lambda kwargs: man.Config.maze() if kwargs.get("reward", "distance") == "distance" else man.Config(),
-                "stack": lambda kwargs: man.Config.stack(), "atari": lambda kwargs: man.Config.atari()}
+ID_OPTIONS = ("bins",)  # the env options of any other gymnasium id
+DISCRETIZED = "man/Discretized-v0"  # a gymnasium id with a Box action, given --bins
+ENV_DEFAULTS = {envs.ENVS["maze"]: lambda kwargs: man.Config.maze() if kwargs.get("reward", "distance") == "distance" else man.Config(),
+                envs.ENVS["stack"]: lambda kwargs: man.Config.stack(), envs.ENVS["atari"]: lambda kwargs: man.Config.atari(),
+                DISCRETIZED: lambda kwargs: man.Config.locomotion()}
 MAZE_DEFAULTS = man.Config.maze()  # what 'man train --help' shows
 # the env options that a preset sets unless they are typed: the paper's observation goes with
 # the paper's settings
@@ -185,11 +200,11 @@ DROP_CHECKPOINT = ("atari",)
 EVAL_KWARGS = {"atari": {"training": False, "max_episode_frames": envs.EVAL_EPISODE_FRAMES}}
 
 
-def default_config(name: str, preset: str, env_kwargs: dict) -> man.Config:
-    """The settings of ``man train NAME`` before the options typed beside it."""
+def default_config(env_id: str, preset: str, env_kwargs: dict) -> man.Config:
+    """The settings of a run of env ``env_id`` before the options typed beside 'man train'."""
     if preset == "paper":
         return man.Config.paper()
-    return ENV_DEFAULTS[name](env_kwargs) if name in ENV_DEFAULTS else man.Config()
+    return ENV_DEFAULTS[env_id](env_kwargs) if env_id in ENV_DEFAULTS else man.Config()
 
 
 def eval_env_kwargs(name: str, env_kwargs: dict) -> dict:
@@ -200,14 +215,25 @@ def eval_env_kwargs(name: str, env_kwargs: dict) -> dict:
 def env_spec(name: str, options: dict, given: set[str]) -> tuple[str, dict]:
     """The gymnasium id and kwargs of ``man train ENV``: a short name (``maze``, ``stack``,
     ``atari``) or any id. ``options``: the env options' values; ``given``: those typed."""
-    own = ENV_OPTIONS.get(name, ())
+    own = ENV_OPTIONS.get(name, ID_OPTIONS)
     stray = sorted(given - set(own))
+    if stray and stray[0] in ID_OPTIONS:
+        fail(f"--bins discretises a Box action space: it applies to a gymnasium id (e.g. HopperBulletEnv-v0), "
+             f"not to {name!r}, whose sub-actions are discrete already")
     if stray:
         owner = next((env for env, names in ENV_OPTIONS.items() if stray[0] in names), "?")
         fail(f"--{stray[0].replace('_', '-')} only applies to 'man train {owner}', not to {name!r}")
     if name in envs.ENVS:
         return envs.ENVS[name], {key: options[key] for key in own}
+    if "bins" in given:
+        return DISCRETIZED, {"env": name, "bins": options["bins"]}
     return name, {}
+
+
+def env_title(env: str, kwargs: dict) -> str:
+    """The env as titles name it: ``maze 6-D``, ``atari Boxing``, ``HopperBulletEnv-v0, 5 bins``."""
+    return (env + (f" {kwargs['dims']}-D" if "dims" in kwargs else "") + (f" {kwargs['game']}" if "game" in kwargs else "")
+            + (f", {kwargs['bins']} bins" if "bins" in kwargs else ""))
 
 
 def metric_names(env) -> tuple[str, ...]:
@@ -378,11 +404,11 @@ def run_settings(params: dict, given: set[str]) -> tuple[str, dict, dict]:
     env, preset = params["env"], plain(params["preset"])
     if preset == "paper" and env != "maze":
         fail(f"--preset paper is the maze's; {env!r} trains with its own defaults (README: 'Environments')")
-    env_options = {name: plain(params[name]) for names in ENV_OPTIONS.values() for name in names}
+    env_options = {name: plain(params[name]) for names in (*ENV_OPTIONS.values(), ID_OPTIONS) for name in names}
     env_options.update({name: value for name, value in PRESET_ENV_OPTIONS.get(preset, {}).items() if name not in given})
     env_id, env_kwargs = env_spec(env, env_options, given & set(env_options))
     settings = config_settings(params)
-    defaults = dataclasses.asdict(default_config(env, preset, env_kwargs))
+    defaults = dataclasses.asdict(default_config(env_id, preset, env_kwargs))
     # the CLI checkpoints every 10k steps unless told otherwise, or unless the env's defaults
     # ask for less often (Atari: its replay memory makes a checkpoint gigabytes)
     settings.update({name: defaults[name] for name in settings
@@ -410,9 +436,11 @@ class Monitor:
         self.clipped, self.log_every, self.tensorboard = clipped, log_every, tensorboard
         self.means = tuple(f"mean_{name}" for name in names)
         self.metric_rows, self.eval_rows = [list(r) for r in rows[0]], [list(r) for r in rows[1]]
-        self.episodes = [man.Episode(*r[:4], bool(r[4]), {n: v for n, v in zip(names, r[5:]) if v != ""})
+        # a blank success: the env does not say (man.success)
+        self.episodes = [man.Episode(*r[:4], None if r[4] == "" else bool(r[4]), {n: v for n, v in zip(names, r[5:]) if v != ""})
                          for r in self.metric_rows]
-        self.evaluations = [man.Evaluation(*r[:4], dict(zip(self.means, r[4:]))) for r in self.eval_rows]
+        self.evaluations = [man.Evaluation(r[0], r[1], math.nan if r[2] == "" else r[2], r[3], dict(zip(self.means, r[4:])))
+                            for r in self.eval_rows]
         self.folder = RunFolder(run_dir)
         self.metrics_file = open(self.folder.metrics, "w", newline="")
         self.eval_file = open(self.folder.evals, "w", newline="")
@@ -438,7 +466,7 @@ class Monitor:
             save_checkpoint(self.run_dir, self.trainer, self)
             return
         if isinstance(event, man.Episode):
-            row = [event.step, event.episode, event.return_, event.length, int(event.success),
+            row = [event.step, event.episode, event.return_, event.length, "" if event.success is None else int(event.success),
                    *(event.metrics.get(name, "") for name in self.names)]
             self.metrics.writerow(row)
             self.metrics_file.flush()  # readable as it grows (man compare's bars, tail -f)
@@ -446,10 +474,12 @@ class Monitor:
             self.episodes.append(event)
             self.recent.append((event.return_, event.success))
             if self.tensorboard is not None:
-                self.log_scalars("train", {"return": event.return_, "length": event.length, "success": int(event.success),
+                self.log_scalars("train", {"return": event.return_, "length": event.length,
+                                           "success": math.nan if event.success is None else int(event.success),
                                            **event.metrics, **self.training_state()})
         else:
-            row = [*event[:4], *(event.metrics.get(mean, "") for mean in self.means)]
+            row = [event.step, event.mean_return, "" if math.isnan(event.success_rate) else event.success_rate,
+                   event.episodes, *(event.metrics.get(mean, "") for mean in self.means)]
             self.evals.writerow(row)
             self.eval_file.flush()
             self.eval_rows.append(row)
@@ -500,8 +530,9 @@ class Monitor:
             line += f" · loss {self.trainer.last_loss:.3f}"
         if n:
             line += f" · {'clipped return' if self.clipped else 'return'} {sum(r for r, _ in self.recent) / n:.1f}"
-            if not self.names:
-                line += f" · success {sum(s for _, s in self.recent) / n:.0%}"
+            said = [s for _, s in self.recent if s is not None]
+            if not self.names and said:
+                line += f" · success {sum(said) / len(said):.0%}"
         if self.evaluations:
             last = self.evaluations[-1]
             if self.names:
@@ -509,6 +540,8 @@ class Monitor:
                 if not self.clipped:  # the evaluation's return is its score where training clips
                     shown.insert(0, ("return", last.mean_return))
                 line += " · eval " + ", ".join(f"{name.replace('_', ' ')} {metric_text(name, value)}" for name, value in shown)
+            elif math.isnan(last.success_rate):  # the env has no notion of success
+                line += f" · eval return {last.mean_return:.1f}"
             else:
                 line += f" · greedy {last.success_rate:.0%} / {last.mean_return:.1f}"
         return line
@@ -541,8 +574,44 @@ def run_folder(out: Path | None, env_name: str, agent: str, force: bool) -> Path
 
 
 def versions() -> dict:
-    return {"python": platform.python_version(), "torch": torch.__version__,
+    return {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__,
             "gymnasium": gym.__version__, "man": man.__version__}
+
+
+def cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or platform.machine()
+
+
+def machine(device: str) -> dict:
+    """What a run's numbers depend on besides its settings, its seed and ``versions()``: the CPU,
+    the vector kernels torch picks on it, the BLAS, the variables that change either, and the
+    device (README: 'Reproducibility'). A seed repeats a run bit for bit where all of it is the same."""
+    config = torch.__config__.show()
+    blas = re.search(r"BLAS_INFO=(\w+)", config)
+    mkl = re.search(r"Math Kernel Library Version ([\w.]+)", config)
+    return {"cpu": cpu_name(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "blas": (blas.group(1) if blas else "?") + (f" {mkl.group(1)}" if mkl and blas and blas.group(1) == "mkl" else ""),
+            **{name: os.environ[name] for name in KERNEL_VARIABLES if name in os.environ}, "device": device}
+
+
+# the variables that choose torch's vector kernels and MKL's code path (README: 'Reproducibility')
+KERNEL_VARIABLES = ("ATEN_CPU_CAPABILITY", "MKL_CBWR")
+
+
+def other_machine(record: dict, device: str) -> str | None:
+    """How the machine that trained the run of ``record`` differs from this one, or None: the
+    same weights can then give other results in the last digits."""
+    here = {**versions(), **machine(device)}
+    there = {**record.get("versions", {}), **record.get("machine", {})}
+    if "machine" not in record:
+        return None  # a run from before man recorded it
+    changed = [f"{name} {there.get(name, 'unset')}, here {here.get(name, 'unset')}" for name in sorted(set(here) | set(there))
+               if name not in ("python", "man", "device") and here.get(name) != there.get(name)]
+    return "; ".join(changed) or None
 
 
 def plot(run_dir: Path, episodes: list[man.Episode], evaluations: list[man.Evaluation], title: str,
@@ -556,8 +625,11 @@ def plot(run_dir: Path, episodes: list[man.Episode], evaluations: list[man.Evalu
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = [(f"mean_{name}", name.replace("_", " ")) for name in names] or [("success_rate", "greedy success")]
-    fig, axes = plt.subplots(1, 1 + len(panels), figsize=(5.5 * (1 + len(panels)), 4))
+    says_success = any(not math.isnan(e.success_rate) for e in evaluations)
+    panels = [(f"mean_{name}", name.replace("_", " ")) for name in names] or (
+        [("success_rate", "greedy success")] if says_success else [])
+    fig, axes = plt.subplots(1, 1 + len(panels), figsize=(5.5 * (1 + len(panels)), 4), squeeze=False)
+    axes = axes[0]
     left = axes[0]
     if episodes:
         returns = [e.return_ for e in episodes]
@@ -588,11 +660,12 @@ def metric_text(name: str, value: float) -> str:
 
 def evaluation_rows(evaluation: man.Evaluation, epsilon: float) -> dict:
     """The summary table's lines of an evaluation: success or the env's metrics, and the return."""
-    rows = {} if evaluation.metrics else {"greedy success": f"{evaluation.success_rate:.0%} of {evaluation.episodes} episodes"}
+    says_success = not evaluation.metrics and not math.isnan(evaluation.success_rate)
+    rows = {"greedy success": f"{evaluation.success_rate:.0%} of {evaluation.episodes} episodes"} if says_success else {}
     rows["greedy mean return" if epsilon == 0 else f"mean return (ε = {epsilon:g})"] = f"{evaluation.mean_return:.2f}"
     for key, value in evaluation.metrics.items():
         rows[key.replace("_", " ")] = metric_text(key, value)
-    if evaluation.metrics:
+    if not says_success:
         rows["episodes"] = f"{evaluation.episodes} evaluation episodes"
     return rows
 
@@ -632,11 +705,12 @@ def train(
     reward: Rewards = typer.Option("distance", help="Maze reward: 'distance' (the paper's shaping) or 'sparse' (+100 at the target, −10 off the grid, 0 otherwise).", rich_help_panel=MAZE),
     max_moving: int = typer.Option(None, min=1, help="Maze: at most this many axes may move in one step; a joint action that moves more is illegal (−10, episode over). Couples the sub-actions (README: 'Environments'). Default: no limit.", rich_help_panel=MAZE),
     game: str = typer.Option("Boxing", help="Atari game: one of Table I's 12, or any ALE game.", rich_help_panel=ATARI),
+    bins: int = typer.Option(None, min=2, help="Discretise each dimension of the env's Box action into this many evenly spaced values, ends included (the locomotion benchmark: 5); trains with the locomotion defaults (README: 'Environments').", rich_help_panel=BOX, show_default=False),
     agent: Agents = typer.Option(MAZE_DEFAULTS.agent, help="Agent: man; the flat dqn and ddqn (Double DQN) baselines; or branch, MAN without the enriched state (independent heads).", rich_help_panel=ALGORITHM),
     target: Targets = typer.Option(MAZE_DEFAULTS.target, help="Reading of the MAN target (README: 'The target').", rich_help_panel=ALGORITHM),
     preset: Presets = typer.Option("default", help="Maze only. 'paper': the paper's 256-512-256 nets, MSE, γ 0.99, 10k burn-in and observation; options given beside it win.", rich_help_panel=ALGORITHM),
     hidden: str = typer.Option(",".join(map(str, MAZE_DEFAULTS.hidden)), help="Hidden widths of each Q-network's head, comma-separated.", rich_help_panel=ALGORITHM),
-    shared_torso: bool = typer.Option(MAZE_DEFAULTS.shared_torso, "--shared-torso", help="Atari: one CNN torso for all sub-action heads.", rich_help_panel=ALGORITHM),
+    shared_torso: bool = typer.Option(MAZE_DEFAULTS.shared_torso, "--shared-torso", help="One torso for all sub-action heads: the Nature CNN on frames, the first hidden layer on flat observations (branch always shares).", rich_help_panel=ALGORITHM),
     lr: float = typer.Option(MAZE_DEFAULTS.lr, help="Adam learning rate.", rich_help_panel=ALGORITHM),
     adam_eps: float = typer.Option(MAZE_DEFAULTS.adam_eps, help="Adam's ε (atari: 1.5e-4).", rich_help_panel=ALGORITHM),
     gamma: float = typer.Option(MAZE_DEFAULTS.gamma, help="Discount γ.", rich_help_panel=ALGORITHM),
@@ -655,6 +729,7 @@ def train(
     seed: int = typer.Option(MAZE_DEFAULTS.seed, min=0, help="Seed of weights, exploration, replay and env.", rich_help_panel=RUN),
     eval_every: int = typer.Option(MAZE_DEFAULTS.eval_every, min=0, help="Greedy evaluation every that many steps (0: at the end only).", rich_help_panel=RUN),
     eval_episodes: int = typer.Option(MAZE_DEFAULTS.eval_episodes, min=1, help="Episodes per evaluation.", rich_help_panel=RUN),
+    eval_steps: int = typer.Option(MAZE_DEFAULTS.eval_steps, min=0, help="If > 0, each evaluation also plays whole episodes until this many steps (the locomotion benchmark: 5000).", rich_help_panel=RUN),
     eval_epsilon: float = typer.Option(MAZE_DEFAULTS.eval_epsilon, min=0.0, max=1.0, help="ε of the evaluation episodes (0: greedy).", rich_help_panel=RUN),
     eval_seed: int = typer.Option(MAZE_DEFAULTS.eval_seed, min=0, help="Evaluation episode i resets its env with seed EVAL_SEED + i.", rich_help_panel=RUN),
     device: str = typer.Option(MAZE_DEFAULTS.device, help="auto, cpu or cuda.", rich_help_panel=RUN),
@@ -662,7 +737,7 @@ def train(
     compile: bool = typer.Option(False, "--compile", help="Compile the update with torch.compile (a GPU: CUDA graphs): faster after seconds to minutes of compiling; results equal to float rounding (README: 'Speed').", rich_help_panel=RUN),
     checkpoint_every: int = typer.Option(10_000, min=0, help="Write checkpoint.pt every that many steps (0: only on Ctrl-C).", rich_help_panel=RUN),
     keep_checkpoint: bool = typer.Option(None, "--keep-checkpoint/--drop-checkpoint", help="Keep checkpoint.pt once the run is done, so that --resume --steps can lengthen it (default: kept, except for atari, whose replay makes it 7 GB).", rich_help_panel=RUN, show_default=False),
-    resume: Path = typer.Option(None, help="Continue this run folder from its checkpoint; only --steps (raised), --quiet and --keep-checkpoint/--drop-checkpoint may be given beside it.", rich_help_panel=RUN),
+    resume: Path = typer.Option(None, help="Continue this run folder from its checkpoint; only --steps (raised), --quiet, --log-every and --keep-checkpoint/--drop-checkpoint may be given beside it.", rich_help_panel=RUN),
     out: Path = typer.Option(None, help="Run folder (default: runs/ENV-AGENT-TIME).", rich_help_panel=RUN),
     force: bool = typer.Option(False, "--force", help="Overwrite the run in --out.", rich_help_panel=RUN),
     quiet: bool = typer.Option(False, "--quiet", help="Print only the summary.", rich_help_panel=RUN),
@@ -709,8 +784,7 @@ class RunPlan(NamedTuple):
     @property
     def title(self) -> str:
         kwargs = self.env_kwargs
-        return (f"{self.settings['agent'].upper()} on {self.env}" + (f" {kwargs['dims']}-D" if "dims" in kwargs else "")
-                + (f" {kwargs['game']}" if "game" in kwargs else ""))
+        return f"{self.settings['agent'].upper()} on {env_title(self.env, self.env_kwargs)}"
 
 
 def new_plan(params: dict, given: set[str]) -> RunPlan:
@@ -780,11 +854,19 @@ def new_run_folder(out: Path | None, env: str, agent: str, force: bool) -> Path:
 
 
 def write_config(run_dir: Path, plan: RunPlan, config: man.Config):
+    """config.json: the plan, the settings and the machine. A resumed run keeps the machine it
+    started on and lists the others it went on on under ``resumed_on``."""
+    folder = RunFolder(run_dir)
+    here = {"versions": versions(), "machine": machine(man.resolve_device(config.device))}
     record = {"env": plan.env, "env_id": plan.env_id, "env_kwargs": plan.env_kwargs,
               "eval_env_kwargs": eval_env_kwargs(plan.env, plan.env_kwargs), "preset": plan.preset,
               "threads": plan.threads, "keep_checkpoint": plan.keep_checkpoint, "tensorboard": plan.tensorboard,
-              **dataclasses.asdict(config), "versions": versions()}
-    folder = RunFolder(run_dir)
+              **dataclasses.asdict(config), **here}
+    if plan.state is not None:
+        before = folder.record()
+        record.update({key: before[key] for key in ("versions", "machine", "resumed_on") if key in before})
+        if "machine" in before and here != {key: before[key] for key in here}:
+            record["resumed_on"] = [*before.get("resumed_on", []), here]
     folder.write_json(folder.config, record)
 
 
@@ -843,10 +925,11 @@ def write_results(run_dir: Path, plan: RunPlan, trainer: man.Trainer, monitor: M
         folder.checkpoint.unlink(missing_ok=True)
     save_torch(trainer.agent.state_dict(), folder.model)
     steps_done = trainer.step - (plan.state["step"] if plan.state else 0)  # in this part
-    summary = {"success_rate": final.success_rate, "mean_return": final.mean_return,
+    wall_s = monitor.wall_s()  # the whole run's, every part of it
+    summary = {"success_rate": None if math.isnan(final.success_rate) else final.success_rate, "mean_return": final.mean_return,
                "eval_episodes": final.episodes, "steps": trainer.step, "episodes": trainer.episode,
                "best_step": monitor.best.step, "best_mean_return": monitor.best.mean_return,
-               "wall_s": round(monitor.wall_s(), 2), **({"wall_s_resumed": round(part_s, 2)} if plan.state else {}),
+               "wall_s": round(wall_s, 2), **({"wall_s_resumed": round(part_s, 2)} if plan.state else {}),
                "steps_per_s": round(steps_done / part_s, 1),
                "device": str(trainer.agent.device), **final.metrics}
     folder.write_json(folder.summary, summary)
@@ -854,7 +937,8 @@ def write_results(run_dir: Path, plan: RunPlan, trainer: man.Trainer, monitor: M
     console.print(summary_table(f"{plan.title}: summary", {
         **evaluation_rows(final, trainer.config.eval_epsilon),
         "steps": f"{trainer.step:,} ({trainer.episode:,} episodes)",
-        "wall time": f"{part_s:.1f} s",
+        # summary.json's wall_s is the whole run's; a resumed run's table shows this part's too
+        "wall time": f"{wall_s:.1f} s" + (f" (this part {part_s:.1f} s)" if plan.state else ""),
         "steps/s": f"{steps_done / part_s:,.0f}",
         "run folder": str(run_dir),
     }))
@@ -880,6 +964,14 @@ def load_agent(run_dir: Path, record: dict, state: dict, env, device: str) -> tu
     except (ValueError, KeyError, RuntimeError) as error:
         fail(f"the run in {run_dir} does not fit this version of man: {error}")
     return config, agent
+
+
+def say_other_machine(run_dir: Path, record: dict, device: str):
+    """A line where the run was trained on another machine than this one (:func:`other_machine`)."""
+    note = other_machine(record, device)
+    if note is not None:
+        console.print(f"[yellow]{run_dir} was trained on another machine ({note}): the same weights can give other results here "
+                      "in the last digits (README: 'Reproducibility')[/]", soft_wrap=True)
 
 
 class TrainedRun(NamedTuple):
@@ -912,7 +1004,7 @@ def load(run_dir: str | Path, policy: str = "final", device: str = "cpu") -> Tra
     """A trained agent in Python, as 'man eval' plays it (README: 'Python API')::
 
         agent, env, config, _ = cli.load("runs/maze-man-TIME")
-        man.evaluate(agent, env, config.eval_episodes, config.eval_seed, config.eval_epsilon)
+        man.evaluate(agent, env, config.eval_episodes, config.eval_seed, config.eval_epsilon, min_steps=config.eval_steps)
 
     A run folder that is missing a file, or does not fit this version, is a ValueError."""
     if policy not in WEIGHTS:
@@ -935,6 +1027,7 @@ def eval_run(
     """Rebuild a run's env and agent, load its weights and play evaluation episodes."""
     torch.set_num_threads(1)  # the fastest for these small nets, as in 'man train'
     agent, env, config, record = open_run(run_dir, plain(policy), device)
+    say_other_machine(run_dir, record, str(agent.device))
     if save_images:
         if "rgb_array" not in env.metadata.get("render_modes", ()):
             fail(f"--save-images: {record['env']} does not render images")
@@ -949,13 +1042,15 @@ def eval_run(
 
         matplotlib.image.imsave(images / f"episode-{i:03d}.png", env.render())
 
+    # the run's evaluation by default (its episodes and, with --eval-steps, at least its steps)
+    min_steps = config.eval_steps if episodes is None else 0
     episodes = episodes or config.eval_episodes
-    evaluation = man.evaluate(agent, env, episodes, config.eval_seed if seed is None else seed,
-                              config.eval_epsilon, episode_end=save_image if save_images else None)
+    evaluation = man.evaluate(agent, env, episodes, config.eval_seed if seed is None else seed, config.eval_epsilon,
+                              episode_end=save_image if save_images else None, min_steps=min_steps)
     how = "greedy evaluation" if config.eval_epsilon == 0 else "evaluation"
-    console.print(summary_table(f"{config.agent.upper()} on {record['env']}: {how} of {WEIGHTS[plain(policy)]}", {
+    console.print(summary_table(f"{config.agent.upper()} on {env_title(record['env'], record['env_kwargs'])}: {how} of {WEIGHTS[plain(policy)]}", {
         "run folder": str(run_dir), **evaluation_rows(evaluation, config.eval_epsilon),
-        **({"images": f"{episodes} PNG in {images}"} if save_images else {}),
+        **({"images": f"{evaluation.episodes} PNG in {images}"} if save_images else {}),
     }))
 
 
@@ -1021,6 +1116,7 @@ def report(
         if record.get("env") != "atari" or record.get("env_kwargs", {}).get("game") not in envs.ATARI_SCORES:
             fail(f"{run_dir} is not a run of one of Table I's games ('man train atari --game NAME')")
         records.append(RunRecord(run_dir, record, folder.read_summary(), []))
+        say_other_machine(run_dir, record, man.resolve_device(device))
     varying = [name for name in varying_settings(records) if name not in ("env_kwargs", "steps")]
     ours: dict[tuple[str, str], list[tuple[float, int]]] = {}  # (game, column) -> (score, steps) per run
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
@@ -1219,7 +1315,8 @@ def result_line(run_dir: Path) -> str:
     summary, record = folder.read_summary(), folder.record()
     parts = [f"return {summary['mean_return']:.1f}"]
     means = [key for key in summary if key.startswith("mean_") and key != "mean_return"]
-    parts += [f"{key[5:].replace('_', ' ')} {metric_text(key, summary[key])}" for key in means] or [f"success {summary['success_rate']:.0%}"]
+    parts += [f"{key[5:].replace('_', ' ')} {metric_text(key, summary[key])}" for key in means] or (
+        [f"success {summary['success_rate']:.0%}"] if summary["success_rate"] is not None else [])
     return f"{' · '.join(parts)} · {summary['wall_s']:.0f} s ({record['steps']:,} steps)"
 
 
@@ -1522,14 +1619,15 @@ def read_record(run_dir: Path) -> RunRecord:
 
 
 # settings that never make two runs different curves
-NOT_A_SETTING = ("seed", "device", "threads", "checkpoint_every", "versions", "env_id", "eval_env_kwargs")
+NOT_A_SETTING = ("seed", "device", "threads", "checkpoint_every", "versions", "machine", "resumed_on", "env_id",
+                 "eval_env_kwargs")
 
 
 def panel_title(config: dict, varying: set[str]) -> str:
     """``maze 4-D``, ``atari Boxing``, ``stack``; other env options only where they vary."""
     kwargs = config.get("env_kwargs", {})
-    title = config["env"] + (f" {kwargs['dims']}-D" if "dims" in kwargs else "") + (f" {kwargs['game']}" if "game" in kwargs else "")
-    return title + "".join(f", {k.replace('_', ' ')} {v}" for k, v in kwargs.items() if k in varying - {"dims", "game"})
+    return env_title(config["env"], kwargs) + "".join(f", {k.replace('_', ' ')} {v}" for k, v in kwargs.items()
+                                                       if k in varying - {"dims", "game", "bins", "env"})
 
 
 def metric_label(metric: str) -> str:
@@ -1613,7 +1711,7 @@ def draw_comparison(run_dirs: list[Path], out: Path):
             groups.setdefault((title, curve_label(record.config, varying)), []).append(record)
     columns = [key for key in records[0].evals[0] if key not in ("step", "episodes")]
     metrics = ["mean_return", *[key for key in columns if key.startswith("mean_") and key != "mean_return"]]
-    if len(metrics) == 1:
+    if len(metrics) == 1 and any("success_rate" in row for r in records for row in r.evals):  # where the env says
         metrics.append("success_rate")
     labels = list(dict.fromkeys(curve for _, curve in groups))  # in the order of man.AGENTS
     palette = plt.get_cmap("tab10" if len(labels) <= 10 else "tab20").colors
@@ -1632,7 +1730,7 @@ def draw_comparison(run_dirs: list[Path], out: Path):
                 if panel != title:
                     continue
                 x, _, mean, std = (list(column) for column in zip(*over_seeds(members, metric)))
-                axis.plot(x, mean, color=colours[curve], label=curve)
+                axis.plot(x, mean, color=colours[curve], label=curve, marker="o" if len(x) == 1 else None)  # one point: a dot
                 axis.fill_between(x, [m - s for m, s in zip(mean, std)], [m + s for m, s in zip(mean, std)],
                                   color=colours[curve], alpha=0.2, linewidth=0)
             axis.set(title=title, xlabel="environment steps", ylabel=f"evaluation {name.replace('_', ' ')}")
@@ -1647,7 +1745,8 @@ def draw_comparison(run_dirs: list[Path], out: Path):
 
     table = Table(title="Final evaluation, mean ± std over seeds", title_justify="left")
     for column in ("env", "agent", "seeds", *map(metric_label, metrics), "return (all evaluations)", "wall s per run"):
-        table.add_column(column, justify="left" if column in ("env", "agent") else "right")
+        numbers = column not in ("env", "agent")  # a number never breaks across lines; the names wrap instead
+        table.add_column(column, justify="right" if numbers else "left", no_wrap=numbers)
     header = ["env", "agent", "seeds", "steps"]
     for metric in [*metrics, "auc_return"]:
         header += [f"{metric}_mean", f"{metric}_std"]
@@ -1716,7 +1815,7 @@ def tabular(
         table.add_column("what it shows")
         for stem, path in experiments.items():
             doc = ast.get_docstring(ast.parse(path.read_text())) or ""
-            table.add_row(stem, doc.splitlines()[0] if doc else "")
+            table.add_row(stem, doc.splitlines()[0].replace("``", "") if doc else "")  # reST literals, as plain text
         console.print(table)
         return
     if name not in experiments:

@@ -881,3 +881,143 @@ def make_atari(game="Boxing", training=True, noop_max=30, max_episode_frames=108
 
 
 gym.register(id="man/Atari-v0", entry_point="envs:make_atari")
+
+
+# ---------------------------------------------------------------------------------------------
+# Any env with a Box action, discretised (continuous control as a factored discrete action)
+# ---------------------------------------------------------------------------------------------
+
+
+class Discretize(gym.ActionWrapper):
+    """A Box action space as ``MultiDiscrete([bins] * d)``: ``bins`` evenly spaced values per
+    dimension, both ends included, d the number of the Box's entries (in its flat order).
+
+    Sub-action k = i sets entry k to ``low_k + i (high_k − low_k) / (bins − 1)``: index 0 is
+    ``low_k`` and index ``bins − 1`` is ``high_k``, exactly. This is the protocol of the
+    branching literature on continuous control (Tavakoli et al. 2018, 2021: 5 values per
+    dimension), under which MAN's sub-action k is the value of joint k.
+    """
+
+    def __init__(self, env, bins):
+        super().__init__(env)
+        box = env.action_space
+        if not isinstance(box, spaces.Box):
+            raise ValueError(f"bins discretise a Box action space; this env's is {box}")
+        if int(bins) != bins or bins < 2:
+            raise ValueError(f"bins must be an integer of at least 2 (both ends are values), not {bins}")
+        low, high = box.low.astype(np.float64).ravel(), box.high.astype(np.float64).ravel()
+        if not (np.isfinite(low).all() and np.isfinite(high).all()):
+            raise ValueError(f"a Box with unbounded actions cannot be discretised evenly: {box}")
+        self.bins, self.box = int(bins), box
+        steps = np.arange(self.bins) / (self.bins - 1)  # (K,): 0, 1/(K-1), ..., 1
+        values = low[:, None] + steps[None, :] * (high - low)[:, None]  # (d, K)
+        values[:, -1] = high  # exactly high, whatever the rounding of the product
+        self.values = values.astype(box.dtype)  # (d, K): the value of index i of dimension k
+        self.action_space = spaces.MultiDiscrete([self.bins] * low.size)
+
+    def action(self, action):
+        """Sub-actions ``(i_1, ..., i_d)`` -> the Box action ``(values[1, i_1], ..., values[d, i_d])``."""
+        index = np.asarray(action, dtype=np.int64)
+        return self.values[np.arange(len(index)), index].reshape(self.box.shape)
+
+
+class Replayed(gym.Wrapper):
+    """Pickles (checkpoints, ``copy.deepcopy``) as how to make the env, its RNG at the last
+    reset and the actions taken since; unpickled, it makes a new env and plays them again.
+
+    For envs whose state lives outside Python (a physics engine's client, as PyBullet's
+    locomotion envs), which pickle as a dead handle or not at all. Replaying is exact where the
+    env is deterministic given its RNG and its actions, as PyBullet is (tested: a replayed
+    copy continues step for step as the original, several episodes in). It costs one episode's
+    steps at most, once per unpickling. ``make(*args)``: a module-level function (it is pickled
+    by name) that makes the env.
+    """
+
+    def __init__(self, make, *args):
+        super().__init__(make(*args))
+        self._make = (make, args)
+        self._reset_from = None  # (RNG state before the last reset, its seed, its options)
+        self._actions = []  # the actions since the last reset
+
+    def reset(self, *, seed=None, options=None):
+        rng = self.env.unwrapped.np_random.bit_generator.state  # a new dict: a copy
+        self._reset_from, self._actions = (rng, seed, options), []
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action):
+        self._actions.append(np.array(action, copy=True))
+        return self.env.step(action)
+
+    def __getstate__(self):
+        return {"make": self._make, "reset_from": self._reset_from, "actions": self._actions}
+
+    def __setstate__(self, state):
+        make, args = state["make"]
+        self.__init__(make, *args)
+        if state["reset_from"] is not None:
+            rng, seed, options = state["reset_from"]
+            self.env.unwrapped.np_random.bit_generator.state = rng
+            self.reset(seed=seed, options=options)
+            for action in state["actions"]:
+                self.step(action)
+
+
+# The package that registers PyBullet's locomotion envs (HopperBulletEnv-v0, ...) with the
+# gymnasium API; pybullet's own pybullet_envs speaks the old gym API only. The 'locomotion' extra.
+LOCOMOTION_PACKAGE = "pybullet_envs_gymnasium"
+
+
+def register(env_id):
+    """Import the package that registers ``env_id``, where it is one this project knows and
+    not registered yet: PyBullet's locomotion ids (``...BulletEnv-v0``). A missing package is
+    a ModuleNotFoundError that names it."""
+    if env_id.endswith("BulletEnv-v0") and env_id not in gym.registry:
+        with no_banner():  # pybullet prints a banner from C at its import
+            import pybullet  # noqa: F401
+            import pybullet_envs_gymnasium  # noqa: F401  (registers the locomotion ids)
+
+
+class BulletLocomotion(gym.Wrapper):
+    """What PyBullet's locomotion envs need to give the same episode for the same seed and actions.
+
+    - A reset when made, with the process's output silenced (:func:`no_banner`). They connect
+      to their physics server and load the robot at their first reset, which prints from C,
+      and that first episode is unlike every later one (measured on Hopper: 14.58 against
+      14.56 in every later evaluation of the same weights). After one reset at birth every
+      episode of a seed is the same in a new env and an old one, which evaluations and
+      :class:`Replayed` rely on (tested).
+    - At every reset, Bullet's contact-breaking threshold back at its default (0.02 m). Bullet
+      keeps it in a global variable that every physics client of the process shares, and
+      :class:`StackEnv` sets its own (:attr:`StackEnv.CONTACT_BREAKING`): after a stacking env
+      in the same process, the same seed and actions gave another HalfCheetah episode.
+    """
+
+    CONTACT_BREAKING = 0.02  # Bullet's default gContactBreakingThreshold, m
+
+    def __init__(self, env):
+        super().__init__(env)
+        with no_banner():
+            self.reset()
+
+    def reset(self, *, seed=None, options=None):
+        obs_info = self.env.reset(seed=seed, options=options)
+        self.env.unwrapped._p.setPhysicsEngineParameter(contactBreakingThreshold=self.CONTACT_BREAKING)
+        return obs_info
+
+
+def _discretized(env_id, bins, kwargs):
+    register(env_id)
+    env = gym.make(env_id, **kwargs)
+    return Discretize(BulletLocomotion(env) if env_id.endswith("BulletEnv-v0") else env, bins)
+
+
+def make_discretized(env, bins=5, **kwargs):
+    """``man/Discretized-v0``: the gymnasium env ``env`` (an id, made with ``kwargs``) with its
+    Box action discretised into ``bins`` values per dimension (:class:`Discretize`), pickled
+    by replay (:class:`Replayed`). The ids of PyBullet's locomotion envs
+    (``HalfCheetahBulletEnv-v0``, ``HopperBulletEnv-v0``, ...) need the ``locomotion`` extra
+    (pybullet-envs-gymnasium), imported only here."""
+    return Replayed(_discretized, env, bins, kwargs)
+
+
+gym.register(id="man/Discretized-v0", entry_point="envs:make_discretized")

@@ -729,7 +729,7 @@ class Trainer:
             if terminated or truncated:
                 self.episode += 1
                 emit(Episode(self.step, self.episode, self.episode_return, self.episode_length,
-                             bool(info.get("is_success", False)), dict(info.get("episode_metrics", {}))))
+                             success(info), dict(info.get("episode_metrics", {}))))
                 self.obs, info = self.env.reset()
                 self.mask = env_mask(info)
                 self.episode_return, self.episode_length = 0.0, 0
@@ -743,7 +743,8 @@ class Trainer:
 
     def evaluate(self, episodes: int | None = None) -> Evaluation:
         c = self.config
-        return evaluate(self.agent, self.eval_env, episodes or c.eval_episodes, c.eval_seed, c.eval_epsilon, self.step)
+        return evaluate(self.agent, self.eval_env, episodes or c.eval_episodes, c.eval_seed, c.eval_epsilon, self.step,
+                        min_steps=c.eval_steps)
 
     def state_dict(self) -> dict:
         """All of the run, as tensors and plain values (``torch.load(weights_only=True)`` reads
@@ -1182,6 +1183,9 @@ class Config:
     """Greedy evaluation every that many steps (0: only at the end)."""
     eval_episodes: int = 100
     """Episodes of each greedy evaluation."""
+    eval_steps: int = 0
+    """If > 0, each evaluation goes on, whole episodes, until it has played at least this many
+    steps too (the protocol of the locomotion benchmark: 5,000 steps, :meth:`locomotion`)."""
     eval_epsilon: float = 0.0
     """ε of the evaluation episodes: 0 is greedy; the Atari protocol plays with 0.05."""
     checkpoint_every: int = 0
@@ -1232,6 +1236,19 @@ class Config:
                       "target_update_every": 2_500, "eps_decay_steps": 1_000_000, "eval_every": 250_000,
                       "eval_episodes": 10, "eval_epsilon": 0.05, "checkpoint_every": 250_000, **overrides})
 
+    @classmethod
+    def locomotion(cls, **overrides) -> "Config":
+        """Continuous control with each action dimension discretised (``man train ENV --bins K``,
+        the PyBullet locomotion benchmark): the published BDQN settings (Tavakoli et al.
+        2018) where a sweep kept them, and the benchmark's protocol: 300k steps; batch 64,
+        replay 100k, learning from 10k, ε 1 → 0.05 over 50k steps, a hard target copy every
+        2,000 updates; after every 10k steps an evaluation of at least 5,000 steps at ε 0.001.
+        Chosen by the sweep of REPRODUCTION.md, *Beyond the paper: continuous control*."""
+        return cls(**{"steps": 300_000, "batch_size": 64, "buffer_size": 100_000, "learning_starts": 10_000,
+                      "eps_end": 0.05, "eps_decay_steps": 50_000, "target_update_every": 2_000,
+                      "eval_every": 10_000, "eval_episodes": 1, "eval_steps": 5_000, "eval_epsilon": 0.001,
+                      **overrides})
+
     def validate(self):
         """Raise ValueError naming the first setting that cannot run."""
         for name in CHOICES:
@@ -1240,7 +1257,8 @@ class Config:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, not {getattr(self, name)}")
-        for name in ("learning_starts", "eps_decay_steps", "eval_every", "target_update_every", "checkpoint_every"):
+        for name in ("learning_starts", "eps_decay_steps", "eval_every", "eval_steps", "target_update_every",
+                     "checkpoint_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be at least 0, not {getattr(self, name)}")
         for name, value in vars(self).items():
@@ -1329,7 +1347,7 @@ class Episode(NamedTuple):
     episode: int
     return_: float
     length: int
-    success: bool
+    success: bool | None  # None: the env does not say (no info["is_success"])
     metrics: dict  # the env's info["episode_metrics"] at the episode's end, e.g. {"height": 4.0}
 
 
@@ -1338,7 +1356,7 @@ class Evaluation(NamedTuple):
 
     step: int
     mean_return: float
-    success_rate: float
+    success_rate: float  # NaN where the env does not say (no info["is_success"])
     episodes: int
     metrics: dict  # mean_<name>: the mean of each info["episode_metrics"] entry over the episodes
 
@@ -1353,16 +1371,25 @@ class Diverged(RuntimeError):
     """The loss became NaN or infinite."""
 
 
-def evaluate(agent, env, episodes, seed, epsilon=0.0, step=0, episode_end=None) -> Evaluation:
-    """Evaluation episodes; episode i resets with ``seed + i``, so that every evaluation sees
+def success(info) -> bool | None:
+    """Whether the episode that ``info`` ends succeeded: ``info["is_success"]``, or None
+    where the env does not say (an env with no notion of success)."""
+    return None if "is_success" not in info else bool(info["is_success"])
+
+
+def evaluate(agent, env, episodes, seed, epsilon=0.0, step=0, episode_end=None, min_steps=0) -> Evaluation:
+    """Evaluation episodes, at least ``episodes`` of them and, whole episodes, at least
+    ``min_steps`` steps; episode i resets with ``seed + i``, so that every evaluation sees
     the same episodes. Greedy, or with probability ``epsilon`` a uniformly random (valid) joint
     action (the Atari protocol, ε = 0.05), drawn from ``seed`` too. Success comes from
-    ``info["is_success"]``; ``metrics`` holds the mean of every ``info["episode_metrics"]`` entry.
+    ``info["is_success"]`` (NaN where no episode has one); ``metrics`` holds the mean of every
+    ``info["episode_metrics"]`` entry.
     ``episode_end(i, env)``, if given, is called at the end of episode i (to render it, say)."""
     rng = np.random.default_rng(seed)
     env.action_space.seed(seed)
     returns, successes, metrics = [], [], {}
-    for i in range(episodes):
+    steps, i = 0, 0
+    while i < episodes or steps < min_steps:
         obs, info = env.reset(seed=seed + i)
         total, done = 0.0, False
         while not done:
@@ -1372,14 +1399,17 @@ def evaluate(agent, env, episodes, seed, epsilon=0.0, step=0, episode_end=None) 
                 a = env_action(env.action_space, agent.act(obs, explore=False, mask=env_mask(info)))
             obs, reward, terminated, truncated, info = env.step(a)
             total += float(reward)
+            steps += 1
             done = terminated or truncated
         returns.append(total)
-        successes.append(bool(info.get("is_success", False)))
+        successes.append(success(info))
         for name, value in info.get("episode_metrics", {}).items():
             metrics.setdefault(f"mean_{name}", []).append(float(value))
         if episode_end is not None:
             episode_end(i, env)
-    return Evaluation(step, float(np.mean(returns)), float(np.mean(successes)), episodes,
+        i += 1
+    said = [s for s in successes if s is not None]
+    return Evaluation(step, float(np.mean(returns)), float(np.mean(said)) if said else math.nan, i,
                       {name: float(np.mean(values)) for name, values in metrics.items()})
 
 

@@ -3,9 +3,14 @@
 import csv
 import dataclasses
 import json
+import os
+import re
+import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from typer.testing import CliRunner
@@ -35,7 +40,9 @@ def test_train_writes_every_file_of_the_run_folder(run_dir):
     config = json.loads((run_dir / "config.json").read_text())
     assert config["env_id"] == "man/Maze-v0" and config["env_kwargs"] == {"dims": 3, "size": 20, "max_steps": 40, "obs": "relative", "reward": "distance", "max_moving": None}
     assert config["hidden"] == [16] and config["steps"] == 300 and config["gamma"] == 0.5
-    assert set(config["versions"]) == {"python", "torch", "gymnasium", "man"}
+    assert set(config["versions"]) == {"python", "torch", "numpy", "gymnasium", "man"}
+    assert config["versions"]["numpy"] == np.__version__ and config["machine"]["device"] == "cpu"
+    assert config["machine"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     with open(run_dir / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
     assert list(rows[0]) == ["step", "episode", "return", "length", "success"]
@@ -148,6 +155,21 @@ def test_module_colon_id_and_any_discrete_env(tmp_path, monkeypatch):
     assert result.exit_code == 0, result.output
     assert json.loads((tmp_path / "r" / "config.json").read_text())["gamma"] == 0.99  # not the maze's 0.5
     assert man_("eval", tmp_path / "r").exit_code == 0
+
+
+def test_module_colon_id_imports_the_module_from_the_current_folder(tmp_path):
+    """As ``python -m`` does: ``man train mygame:mygame/Match-v0`` run from the module's own folder."""
+    (tmp_path / "mygame.py").write_text(textwrap.dedent("""
+        import gymnasium as gym
+        gym.register(id="mygame/Match-v0", entry_point="gymnasium.envs.classic_control:CartPoleEnv")
+    """))
+    script = Path(sys.executable).with_name("man")  # the console script: no '' on its sys.path, unlike python -m
+    if not script.is_file():
+        pytest.skip("no man console script beside this python")
+    env = {key: value for key, value in os.environ.items() if key != "PYTHONPATH"}
+    for command in (["train", "mygame:mygame/Match-v0", "--out", "run", *SHORT], ["eval", "run", "--episodes", "1"]):
+        done = subprocess.run([str(script), *command], cwd=tmp_path, env=env, capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr
 
 
 BAD_TRAIN = {
@@ -369,6 +391,31 @@ def test_compare_reuses_finished_runs_and_plot_redraws(comparison):
     assert (out / "return.png").is_file()
     other = man_("compare", "maze", "--dims", "2", "--agents", "man", "--seeds", 1, "--out", out, *TINY[2:], "--steps", 400)
     assert other.exit_code == 2 and "steps = 300, not 400" in other.output
+
+
+def test_plot_tables_keep_their_numbers_whole_at_80_columns_and_one_point_curves_show(comparison, tmp_path, monkeypatch):
+    """A number cut across two lines of its cell ('130.38 ±' then '0.00') reads as two; a curve
+    of one evaluation (--steps below --eval-every) is a dot, not an empty panel."""
+    import matplotlib.figure
+
+    out, _ = comparison
+    monkeypatch.setattr(cli.console, "width", 80)
+    lines = {}  # figure name -> every curve's (points, marker)
+    save = matplotlib.figure.Figure.savefig
+
+    def keep(fig, path, **kwargs):
+        lines[Path(path).name] = [(len(line.get_xdata()), line.get_marker()) for axis in fig.axes for line in axis.lines]
+        return save(fig, path, **kwargs)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", keep)
+    result = man_("plot", out, "--out", tmp_path)
+    assert result.exit_code == 0 and "±" in result.output
+    assert not re.search(r"±\s*│", result.output), result.output  # '±' last in its line of the cell
+    assert all(points > 1 for points, _ in lines["return.png"])
+    one = man_("compare", "maze", "--dims", "2", "--agents", "man", "--seeds", 1, "--out", tmp_path / "one",
+               "--eval-every", "500", *TINY[:4], *TINY[6:])
+    assert one.exit_code == 0, one.output
+    assert lines["return.png"] == [(1, "o")] and lines["success.png"] == [(1, "o")]
 
 
 @pytest.mark.parametrize("args, message", [
