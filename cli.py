@@ -1,4 +1,4 @@
-"""``man``: train and evaluate MAN, DQN and Double DQN from the command line.
+"""``man``: train, evaluate and compare MAN, DQN, Double DQN and branch from the command line.
 
     man train maze --dims 6                 # MAN on the 6-D maze, live progress, summary table
     man train maze --dims 6 --agent dqn     # the DQN baseline on the same maze
@@ -355,7 +355,8 @@ class RunFolder:
         record, state = self.read(self.checkpoint, "--resume: ")
         if not isinstance(state, dict) or state.get("format") != man.CHECKPOINT_FORMAT:
             fail(f"--resume {self.path}: checkpoint format {state.get('format') if isinstance(state, dict) else '?'}"
-                 f", this man reads format {man.CHECKPOINT_FORMAT}")
+                 f", this man reads format {man.CHECKPOINT_FORMAT}: another version of man wrote it, and its run "
+                 "would not go on as it started here; train it afresh")
         return record, state
 
     def record(self) -> dict:
@@ -734,6 +735,7 @@ def train(
     eval_seed: int = typer.Option(MAZE_DEFAULTS.eval_seed, min=0, help="Evaluation episode i resets its env with seed EVAL_SEED + i.", rich_help_panel=RUN),
     device: str = typer.Option(MAZE_DEFAULTS.device, help="auto, cpu or cuda.", rich_help_panel=RUN),
     threads: int = typer.Option(1, min=1, help="torch CPU threads (1 is fastest for these small nets).", rich_help_panel=RUN),
+    portable_kernels: bool = typer.Option(False, "--portable-kernels", help="Run on the CPU kernels that every x86-64 CPU has (torch without its vector kernels, MKL's COMPATIBLE path), so that a seed gives the same run on any of them; runs take 1.3 to 2 times as long (README: 'Reproducibility').", rich_help_panel=RUN),
     compile: bool = typer.Option(False, "--compile", help="Compile the update with torch.compile (a GPU: CUDA graphs): faster after seconds to minutes of compiling; results equal to float rounding (README: 'Speed').", rich_help_panel=RUN),
     checkpoint_every: int = typer.Option(10_000, min=0, help="Write checkpoint.pt every that many steps (0: only on Ctrl-C).", rich_help_panel=RUN),
     keep_checkpoint: bool = typer.Option(None, "--keep-checkpoint/--drop-checkpoint", help="Keep checkpoint.pt once the run is done, so that --resume --steps can lengthen it (default: kept, except for atari, whose replay makes it 7 GB).", rich_help_panel=RUN, show_default=False),
@@ -779,6 +781,7 @@ class RunPlan(NamedTuple):
     threads: int
     keep_checkpoint: bool
     tensorboard: bool
+    portable_kernels: bool
     state: dict | None = None  # the checkpoint of a resumed run
 
     @property
@@ -794,7 +797,8 @@ def new_plan(params: dict, given: set[str]) -> RunPlan:
     env_id, env_kwargs, settings = run_settings(params, given)
     keep = params["keep_checkpoint"]
     return RunPlan(params["env"], env_id, env_kwargs, settings, plain(params["preset"]), params["threads"],
-                   params["env"] not in DROP_CHECKPOINT if keep is None else keep, params["tensorboard"])
+                   params["env"] not in DROP_CHECKPOINT if keep is None else keep, params["tensorboard"],
+                   params["portable_kernels"])
 
 
 def resumed_plan(run_dir: Path, params: dict, given: set[str]) -> RunPlan | None:
@@ -816,7 +820,7 @@ def resumed_plan(run_dir: Path, params: dict, given: set[str]) -> RunPlan | None
     keep = params["keep_checkpoint"] if "keep_checkpoint" in given else record.get("keep_checkpoint")
     return RunPlan(record["env"], record["env_id"], record["env_kwargs"], {**recorded_settings(record), "steps": steps},
                    record["preset"], record["threads"], record["env"] not in DROP_CHECKPOINT if keep is None else keep,
-                   record.get("tensorboard", False), state)
+                   record.get("tensorboard", False), record.get("portable_kernels", False), state)
 
 
 def make_trainer(plan: RunPlan, resume: Path | None) -> tuple[man.Trainer, gym.Env]:
@@ -824,6 +828,9 @@ def make_trainer(plan: RunPlan, resume: Path | None) -> tuple[man.Trainer, gym.E
     and its training env."""
     if plan.tensorboard:
         tensorboard_writer()  # a missing package is a usage error now, not after training
+    if plan.portable_kernels and not on_portable_kernels():
+        fail(f"--portable-kernels: {' '.join(f'{k}={v}' for k, v in PORTABLE_KERNELS.items())} must be set before "
+             "torch starts; the man command sets them itself, and here torch started without them")
     torch.set_num_threads(plan.threads)
     train_env = make_env(plan.env_id, plan.env_kwargs)
     eval_env = make_env(plan.env_id, eval_env_kwargs(plan.env, plan.env_kwargs))
@@ -861,6 +868,7 @@ def write_config(run_dir: Path, plan: RunPlan, config: man.Config):
     record = {"env": plan.env, "env_id": plan.env_id, "env_kwargs": plan.env_kwargs,
               "eval_env_kwargs": eval_env_kwargs(plan.env, plan.env_kwargs), "preset": plan.preset,
               "threads": plan.threads, "keep_checkpoint": plan.keep_checkpoint, "tensorboard": plan.tensorboard,
+              "portable_kernels": plan.portable_kernels,
               **dataclasses.asdict(config), **here}
     if plan.state is not None:
         before = folder.record()
@@ -1831,7 +1839,36 @@ def tabular(
     console.print(f"wrote {out / (name + '.png')} and {out / (name + '.csv')}")
 
 
+# the CPU kernels that every x86-64 CPU has: torch without its vector kernels, and MKL's path of
+# conditional numerical reproducibility that takes the same instructions on every CPU
+PORTABLE_KERNELS = {"ATEN_CPU_CAPABILITY": "default", "MKL_CBWR": "COMPATIBLE"}
+
+
+def on_portable_kernels() -> bool:
+    """Whether this process started with PORTABLE_KERNELS: torch and MKL read them once, at their start."""
+    return all(os.environ.get(name) == value for name, value in PORTABLE_KERNELS.items())
+
+
+def asks_for_portable_kernels(argv: list[str]) -> bool:
+    """Whether the command ``argv`` is a 'man train' that runs on PORTABLE_KERNELS: given
+    --portable-kernels, or resuming a run that had them (its config.json says so)."""
+    if not argv or argv[0] != "train":
+        return False
+    if "--portable-kernels" in argv:
+        return True
+    resume = next((argv[i + 1] for i, arg in enumerate(argv[:-1]) if arg == "--resume"), None)
+    resume = resume or next((arg.split("=", 1)[1] for arg in argv if arg.startswith("--resume=")), None)
+    try:
+        return bool(resume) and json.loads(RunFolder(resume).config.read_text()).get("portable_kernels", False)
+    except (OSError, ValueError, AttributeError):
+        return False  # 'man train --resume' says what is wrong with the folder
+
+
 def main():
+    argv = sys.argv[1:]
+    if asks_for_portable_kernels(argv) and not on_portable_kernels():
+        # torch has started on this CPU's kernels: the same command again, in a process that starts on the portable ones
+        os.execve(sys.executable, sys.orig_argv, {**os.environ, **PORTABLE_KERNELS})
     app()
 
 

@@ -6,43 +6,43 @@ after another. Sub-action k has its own value function Q^k(u^k, a^k) over the *e
 u^k = (s, a^1, ..., a^{k-1}) (Definition 2), and every Q^k learns by temporal differences from
 Q^j, j = 1 + (k mod n) (Eq. (7)).
 
-The file follows Section IV of the paper, then one appendix:
+The file has two parts. The first, between the lines BEGIN REFERENCE and END REFERENCE, is
+all of MAN in the order of Section IV, and runs on its own: pasted into an empty file it needs
+nothing but its imports (torch, numpy, the standard library).
 
 1. the factorisation and the enriched state (Definitions 1 and 2);
-2. the targets, as pure functions with the paper's equations (DQN, Double DQN, MAN, chain);
+2. the targets, as pure functions with the paper's equations (DQN, Double DQN, MAN, chain,
+   the ``branch`` ablation);
 3. tabular Multi-Action Q-learning (Section IV-A) and flat Q-learning;
-4. deep MAN (Section IV-B, Algorithm 1): the networks (a plain reference version to read),
-   the greedy chain, the targets, the loss and the target update, with DQN, Double DQN and
-   the ``branch`` ablation on the same code path;
-5. the replay buffer and the one training loop.
+4. deep MAN (Section IV-B): plain networks, the greedy chain, the targets of every reading,
+   the loss of Eq. (8), the soft and the hard update of the target networks;
+5. the training loop of Algorithm 1, ``reference_train``.
 
-Everything after the banner "Engineering, not in the paper" is what makes it run fast and
-safely: the stacked networks and the Atari CNN, action masks, the frame replay buffer, the
-memory checks, the settings and presets, events, evaluation and ``train()``. A reader who
-stops at the banner has read all of MAN.
+The second part, after END REFERENCE, is the engineering that makes it fast and safe: the
+stacked networks and the Atari CNN, the ``Agent`` (MAN, DQN, Double DQN and ``branch`` on one
+code path) and the ``Trainer`` (the same loop with checkpoints, evaluations and events), the
+replay buffers, action masks, memory checks, settings and presets, and ``train()``. Tests
+hold the agent to the reference part: outputs, gradients, the greedy chain, acting, every
+reading's targets with and without masks, the loss and one update.
 
 Equations are numbered as the paper prints them, with the label of its LaTeX source beside
-them: Eq. (3) ``update_I_new``, Eq. (6) ``q_update_final``, Eq. (7) ``update_final``, Eq. (8)
-the loss of Section IV-B. No printing, no files, no argument parsing: ``cli.py`` owns those.
+them: Eq. (6) ``q_update_final``, Eq. (7) ``update_final``, Eq. (8) the loss of Section IV-B.
+No printing, no files, no argument parsing: ``cli.py`` owns those.
 """
 
 from __future__ import annotations
 
+# ============================================================ BEGIN REFERENCE: all of MAN =====
+# This block runs when pasted alone into an empty file (tested): it uses no name from below END
+# REFERENCE. Its imports are its own.
+
 import copy
 import math
-import os
-import pickle
-from dataclasses import dataclass, field
-from typing import Callable, NamedTuple
 
-import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
-
-__version__ = "0.1.0"
-CHECKPOINT_FORMAT = 2  # bump when Trainer.state_dict changes shape
 
 AGENTS = ("man", "dqn", "ddqn", "branch")
 TARGETS = ("paper", "code", "chain")
@@ -104,9 +104,9 @@ def enrich(s, a, k, nvec):
 # ---------------------------------------------------------------------------------------------
 # 2. The targets
 # ---------------------------------------------------------------------------------------------
-# Every target is a pure function of arrays. ``r`` and ``terminated`` have the batch shape
-# (B,) (or () for one tabular transition); values have that shape plus one axis for the level
-# k. Only ``terminated`` cuts the bootstrap: a time-limit truncation bootstraps as usual (easy
+# Every target is a pure function of torch tensors; ``man_target`` and ``chain_target`` take
+# numpy arrays too (the tabular agent's). ``r`` and ``terminated`` have the batch shape (B,)
+# (or () for one tabular transition); values have that shape plus one axis for the level k. Only ``terminated`` cuts the bootstrap: a time-limit truncation bootstraps as usual (easy
 # to overlook; the authors' code treats the time limit as terminal).
 
 def double_q(q_online, q_target):
@@ -332,7 +332,8 @@ class TabularQ:
 
 
 # ---------------------------------------------------------------------------------------------
-# 4. Deep MAN (Section IV-B, Algorithm 1)
+# 4. Deep MAN (Section IV-B, Algorithm 1): the networks, the greedy chain, the targets, the
+#    loss and the target networks' update
 # ---------------------------------------------------------------------------------------------
 
 
@@ -345,43 +346,205 @@ def mlp(widths):
 
 
 class ReferenceQNetworks(nn.Module):
-    """``Q^1, ..., Q^n`` as n plain MLPs, ``Q^k(u^k, ·) = mlp^k(enrich(s, a, k))``: the networks
-    to read, for flat observations. The agent runs :class:`QNetworks`, which computes exactly
-    these functions with all n heads in one batched call (tested equal: outputs and gradients,
-    the greedy chain and the targets); it is the fast path (README, *Speed*).
+    """``Q^1, ..., Q^n`` as n plain MLPs, ``Q^k(u^k, ·) = mlp^k(enrich(φ(s), a, k))``: the
+    networks to read, for flat observations. ``φ`` is the identity, or with
+    ``shared_torso=True`` one hidden layer (ReLU) that every head shares (the shared feature
+    module of the paper's conclusion). The agent of the engineering part runs
+    :class:`QNetworks`, which computes exactly these functions with all n heads in one batched
+    call (tested equal: outputs, gradients, the greedy chain, the targets, the loss, an update).
     """
 
-    def __init__(self, obs_dim, nvec, hidden):
+    def __init__(self, obs_dim, nvec, hidden, shared_torso=False):
         super().__init__()
         self.nvec = tuple(int(K) for K in nvec)
-        self.heads = nn.ModuleList(mlp([obs_dim + sum(self.nvec[:k]), *hidden, K]) for k, K in enumerate(self.nvec))
+        if shared_torso:
+            self.torso, features, hidden = nn.Sequential(nn.Linear(obs_dim, hidden[0]), nn.ReLU()), hidden[0], hidden[1:]
+        else:
+            self.torso, features = nn.Identity(), obs_dim
+        self.heads = nn.ModuleList(mlp([features + sum(self.nvec[:k]), *hidden, K]) for k, K in enumerate(self.nvec))
 
     def forward(self, k, s, a):
-        """``Q^k(u^k, ·)``, u^k = (s, a^1..a^{k-1}), k counted from 0: (B, D), (B, n) -> (B, K^k)."""
-        return self.heads[k](enrich(s, a, k, self.nvec))
+        """``Q^k(u^k, ·)``, u^k = (φ(s), a^1..a^{k-1}), k counted from 0: (B, D), (B, n) -> (B, K^k)."""
+        return self.heads[k](enrich(self.torso(s), a, k, self.nvec))
+
+
+def masked_values(q, valid_k):
+    """``q`` where ``valid_k`` allows, -inf elsewhere, so that no max or argmax picks an
+    invalid action (an env's action mask); ``valid_k`` None: every action is valid."""
+    return q if valid_k is None else q.masked_fill(~valid_k, -math.inf)
 
 
 @torch.no_grad()
-def greedy_chain(q, s):
+def greedy_chain(q, s, valid=None):
     """The greedy chain ``A^k = argmax_a Q^k((s, A^1, ..., A^{k-1}), a)``, k = 1..n, one
     sub-action after another (Algorithm 1's argmax line). ``q``: :class:`ReferenceQNetworks`;
-    ``s``: (B, D). Returns (B, n) long. (The agent's fast twin: :meth:`Agent.chain`.)"""
+    ``s``: (B, D); ``valid``: None, or per level k the valid actions, (B, K^k) bool.
+    Returns (B, n) long. (The agent's fast twin: :meth:`Agent.chain`.)"""
     A = torch.zeros((s.shape[0], len(q.nvec)), dtype=torch.long, device=s.device)
     for k in range(len(q.nvec)):
-        A[:, k] = q(k, s, A).argmax(dim=-1)  # u^k reads A^1..A^{k-1} only
+        # u^k reads A^1..A^{k-1} only
+        A[:, k] = masked_values(q(k, s, A), None if valid is None else valid[k]).argmax(dim=-1)
     return A
 
 
+def double_q_level(q_online, q_target, k, s, prefix, valid_k=None):
+    """``Q^k(u^k, argmax_a Q^k(u^k, a; θ); θ⁻)`` at ``u^k = (s, prefix[:, :k])``: level k's
+    value, the online net selecting (over the valid actions), the target net evaluating. (B,)"""
+    return double_q(masked_values(q_online(k, s, prefix), valid_k), q_target(k, s, prefix))
+
+
 @torch.no_grad()
-def reference_man_target(q_online, q_target, r, s_next, terminated, gamma):
+def reference_man_target(q_online, q_target, r, s_next, terminated, gamma, valid_next=None):
     """Algorithm 1's target line for every level k, the ``paper`` reading:
     ``y^k = r + γ (1 − D) Q^j(u^j_{t+1}, A^j_next; θ⁻)``, j = 1 + (k mod n), where the online
     nets choose the greedy chain ``A_next`` at s_{t+1} and the target nets evaluate it.
     Returns (B, n). (The agent's fast twin: :meth:`Agent.targets`.)"""
-    A_next = greedy_chain(q_online, s_next)  # (B, n): the online nets select
+    A_next = greedy_chain(q_online, s_next, valid_next)  # (B, n): the online nets select
     v_next = torch.stack([q_target(j, s_next, A_next).gather(-1, A_next[:, j, None]).squeeze(-1)
                           for j in range(len(q_target.nvec))], dim=-1)  # (B, n): the target nets evaluate
     return man_target(r, terminated, gamma, v_next)  # r + γ (1 − D) v_next[:, j]
+
+
+@torch.no_grad()
+def reference_targets(q_online, q_target, s, a, r, s_next, terminated, gamma, target="paper", valid=None,
+                      valid_next=None):
+    """``y^k`` of every level under each reading of the target (``TARGETS``): (B, n).
+
+    - ``paper``: :func:`reference_man_target`, the greedy chain at s_{t+1};
+    - ``code``: Eq. (7) with the transition's own prefix, ``u^j_{t+1} = (s_{t+1}, a^{1:j-1}_t)``;
+    - ``chain``: Definition 3 within the step and Eq. (6) across it (:func:`chain_target`).
+
+    Each level's value is evaluated Double-DQN style (:func:`double_q_level`). ``valid``,
+    ``valid_next``: per level, the valid actions at s and at s_{t+1} (or None)."""
+    check_choice("target", target)
+    n = len(q_online.nvec)
+    level = lambda mask, k: None if mask is None else mask[k]  # noqa: E731
+    if target == "paper":
+        return reference_man_target(q_online, q_target, r, s_next, terminated, gamma, valid_next)
+    v_next = torch.stack([double_q_level(q_online, q_target, j, s_next, a, level(valid_next, j)) for j in range(n)], dim=-1)
+    if target == "code":
+        return man_target(r, terminated, gamma, v_next)  # u^j_{t+1} = (s_{t+1}, a^{1:j-1}_t)
+    v_now = torch.stack([double_q_level(q_online, q_target, k, s, a, level(valid, k)) for k in range(n)], dim=-1)
+    return chain_target(r, terminated, gamma, v_now, v_next[:, 0])  # v_next[:, 0]: V^1(s_{t+1}), no prefix
+
+
+def reference_loss(q_online, q_target, s, a, r, s_next, terminated, gamma, target="paper", loss="huber",
+                   valid=None, valid_next=None):
+    r"""The loss of Section IV-B (Eq. (8)) for all n networks at once:
+
+    .. math:: L = \sum_k \mathbb{E}_B\left[\ell\left(y^k - Q^k(u^k_t, a^k_t; \theta^k)\right)\right]
+
+    ``ℓ`` the square (``mse``, the paper's) or Huber's (``huber``); the targets ``y^k`` of the
+    reading ``target`` carry no gradient. Heads that share no parameters get each the gradient
+    of its own term (Algorithm 1 accumulates Δ^k per k); a shared torso gets the sum of all n.
+    """
+    check_choice("loss", loss)
+    y = reference_targets(q_online, q_target, s, a, r, s_next, terminated, gamma, target, valid, valid_next)  # (B, n)
+    q_taken = torch.stack([q_online(k, s, a).gather(-1, a[:, k, None]).squeeze(-1)
+                           for k in range(len(q_online.nvec))], dim=-1)  # (B, n): Q^k(u^k_t, a^k_t)
+    td_loss = F.smooth_l1_loss if loss == "huber" else F.mse_loss
+    return td_loss(q_taken, y, reduction="none").mean(dim=0).sum()  # the mean over B, the sum over k
+
+
+@torch.no_grad()
+def soft_update(q_target, q_online, tau):
+    """θ⁻ ← τ θ + (1 − τ) θ⁻, after every update (the paper's τ 0.005)."""
+    for theta_target, theta in zip(q_target.parameters(), q_online.parameters()):
+        theta_target.lerp_(theta, tau)  # θ⁻ + τ (θ − θ⁻)
+
+
+@torch.no_grad()
+def hard_update(q_target, q_online):
+    """θ⁻ ← θ: the target networks become a copy (DQN's, every C updates)."""
+    q_target.load_state_dict(q_online.state_dict())
+
+
+# ---------------------------------------------------------------------------------------------
+# 5. The training loop (Algorithm 1)
+# ---------------------------------------------------------------------------------------------
+
+
+def linear_schedule(step, start, end, duration):
+    """ε decays linearly from ``start`` to ``end`` over ``duration`` steps, then stays."""
+    if duration == 0:
+        return end
+    return start + (end - start) * min(step / duration, 1.0)
+
+
+@torch.no_grad()
+def epsilon_greedy_chain(q, s, epsilon, rng):
+    """Algorithm 1, lines 5-7: ``a^1, ..., a^n`` one after another, each with probability ε
+    uniformly random and otherwise ``argmax Q^k(u^k, ·)``. A random ``a^k`` enters the enriched
+    state of every later level like a greedy one. ``s``: (D,). Returns (n,) numpy integers."""
+    a = torch.zeros((1, len(q.nvec)), dtype=torch.long)
+    for k, K in enumerate(q.nvec):
+        a[0, k] = int(rng.integers(K)) if rng.random() < epsilon else q(k, s[None], a).argmax(dim=-1)[0]
+    return a[0].numpy()
+
+
+def reference_train(env, steps=10_000, hidden=(64, 64), lr=1e-3, gamma=0.99, tau=0.005, batch_size=32,
+                    buffer_size=50_000, learning_starts=500, eps_start=1.0, eps_end=0.1, eps_decay_steps=3_000,
+                    target="paper", loss="huber", seed=0):
+    """Deep MAN on any gymnasium env with a flat Box observation and a MultiDiscrete action:
+    Algorithm 1 with the reference networks, a plain replay memory and the soft target update.
+    The first ``learning_starts`` steps act uniformly at random; then ε falls linearly from
+    ``eps_start`` to ``eps_end`` over ``eps_decay_steps`` steps. Returns the online networks.
+    (The engineering part's :class:`Trainer` is the same loop, fast, with checkpoints.)"""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    nvec = [int(K) for K in env.action_space.nvec]
+    q_online = ReferenceQNetworks(env.observation_space.shape[0], nvec, hidden)  # θ^1..θ^n
+    q_target = copy.deepcopy(q_online).requires_grad_(False)  # θ⁻
+    optimizer = torch.optim.Adam(q_online.parameters(), lr=lr)
+    replay, oldest = [], 0  # (s, a, r, s', D); once full, each new one replaces the oldest
+    s, _ = env.reset(seed=seed)
+    for t in range(steps):
+        epsilon = 1.0 if t < learning_starts else linear_schedule(t - learning_starts, eps_start, eps_end, eps_decay_steps)
+        a = epsilon_greedy_chain(q_online, torch.as_tensor(s, dtype=torch.float32), epsilon, rng)
+        s_next, r, terminated, truncated, _ = env.step(a)
+        # s_next is the true s_{t+1} even at a time limit, which bootstraps: only D_t cuts
+        if len(replay) < buffer_size:
+            replay.append((s, a, r, s_next, terminated))
+        else:
+            replay[oldest], oldest = (s, a, r, s_next, terminated), (oldest + 1) % buffer_size
+        s = env.reset()[0] if terminated or truncated else s_next
+        if t >= learning_starts:
+            batch = [replay[i] for i in rng.integers(len(replay), size=batch_size)]
+            s_b, a_b, r_b, s_next_b, d_b = (torch.as_tensor(np.array(x), dtype=dtype) for x, dtype in zip(
+                zip(*batch), (torch.float32, torch.long, torch.float32, torch.float32, torch.float32)))
+            loss_t = reference_loss(q_online, q_target, s_b, a_b, r_b, s_next_b, d_b, gamma, target, loss)  # Eq. (8)
+            optimizer.zero_grad()
+            loss_t.backward()
+            optimizer.step()
+            soft_update(q_target, q_online, tau)
+    return q_online
+
+
+# ============================================================== END REFERENCE ================
+
+import os
+import pickle
+from dataclasses import dataclass, field
+from typing import Callable, NamedTuple
+
+import gymnasium as gym
+
+__version__ = "0.1.0"
+# The format of Trainer.state_dict (checkpoint.pt). Bump it when the state's shape changes, and
+# when a run resumed from an older checkpoint would go on otherwise than it started (format 3:
+# the burn-in, whose ε schedule moved, and the Replayed envs), so that --resume refuses it.
+CHECKPOINT_FORMAT = 3
+
+
+# =============================================================================================
+# Engineering, not in the paper: speed, the agent and the trainer, Atari, masks, memory,
+# settings, events, train()
+# =============================================================================================
+
+
+# ---------------------------------------------------------------------------------------------
+# The agent: MAN, DQN, Double DQN and branch on the stacked networks
+# ---------------------------------------------------------------------------------------------
 
 
 class Agent:
@@ -563,10 +726,9 @@ class Agent:
         ``target_update_every = C > 0`` (Algorithm 1, last lines)."""
         if self.target_update_every > 0:
             if self.updates % self.target_update_every == 0:
-                self.q_target.load_state_dict(self.q_online.state_dict())
+                hard_update(self.q_target, self.q_online)
             return
-        for theta_target, theta in zip(self.q_target.parameters(), self.q_online.parameters()):
-            theta_target.lerp_(theta, self.tau)  # θ⁻ + τ (θ − θ⁻)
+        soft_update(self.q_target, self.q_online, self.tau)
 
     # -- engineering: action masks and saved state ---------------------------------------------
 
@@ -603,7 +765,7 @@ class Agent:
 
 
 # ---------------------------------------------------------------------------------------------
-# 5. The replay buffer and the training loop
+# The replay buffer and the training loop
 # ---------------------------------------------------------------------------------------------
 
 
@@ -666,13 +828,6 @@ class ReplayBuffer:
         for name in self.fields:
             getattr(self, name)[: state["size"]] = state[name].numpy()
         self.pos, self.size = state["pos"], state["size"]
-
-
-def linear_schedule(step, start, end, duration):
-    """ε decays linearly from ``start`` to ``end`` over ``duration`` steps, then stays."""
-    if duration == 0:
-        return end
-    return start + (end - start) * min(step / duration, 1.0)
 
 
 class Trainer:
@@ -782,11 +937,6 @@ class Trainer:
         self.obs = state["obs"].numpy()
         self.mask = None if state["mask"] is None else state["mask"].numpy()
         self.episode_return, self.episode_length = state["episode_return"], state["episode_length"]
-
-
-# =============================================================================================
-# Engineering, not in the paper: speed, Atari, masks, memory, settings, events, train()
-# =============================================================================================
 
 
 # ---------------------------------------------------------------------------------------------
@@ -958,10 +1108,9 @@ def joint_mask(masks):
 
 
 def masked(q, valid):
-    """``q`` at the valid actions and -inf elsewhere, so that no max or argmax picks an invalid
-    one; ``valid`` None: all are valid. ``valid`` may have more columns than ``q`` (the padding
-    of heads with fewer than max K outputs): its first ones count."""
-    return q if valid is None else q.masked_fill(~valid[..., : q.shape[-1]], -math.inf)
+    """:func:`masked_values` for the stacked heads: ``valid`` may have more columns than ``q``
+    (the padding of heads with fewer than max K outputs), of which the first ones count."""
+    return masked_values(q, None if valid is None else valid[..., : q.shape[-1]])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1206,8 +1355,9 @@ class Config:
     def maze(cls, **overrides) -> "Config":
         """The maze's defaults (``man train maze``), chosen by a sweep over γ and the maze's
         observation on the 6-D maze (REPRODUCTION.md, *The maze defaults*): γ 0.5 and 60k
-        steps, with the ``relative`` observation of the env. The shaped reward makes the
-        myopic policy optimal, and at γ 0.99 the value gaps between moves drown in TD noise."""
+        steps. The shaped reward makes the myopic policy optimal, and at γ 0.99 the value gaps
+        between moves drown in TD noise. The observation belongs to the env, not to a Config:
+        ``man train maze`` makes ``MazeEnv(obs="relative")``, whose default is ``"paper"``."""
         return cls(**{"gamma": 0.5, "steps": 60_000, **overrides})
 
     @classmethod

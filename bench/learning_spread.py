@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 import os
 import statistics
@@ -46,6 +47,8 @@ def figures() -> dict:
     """name -> (figure(seed) -> float, the test that asserts on it, its bound as text)."""
     sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
     import test_learning as t
+    import test_locomotion as loco
+    import test_reference as paste
     import test_tabular_experiments as x
 
     import man
@@ -68,6 +71,18 @@ def figures() -> dict:
         reference = biased if against == "fixed" else v_star
         return float(np.mean([abs(agent.q(s).max() - reference[s]) for s in v_star]) / bias)
 
+    @functools.lru_cache(maxsize=None)
+    def pasted(seed):
+        """The paste test's two figures (one run of its driver: both loops)."""
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as folder:
+            return paste.paste_and_run(Path(folder), 4_000, seed)
+
+    @functools.lru_cache(maxsize=None)
+    def sparse(seed, target, gamma=0.99):
+        return t.deep_sparse_maze(target, gamma=gamma, seed=seed)
+
     def sparse_tabular(kind, gamma):
         return lambda seed: t.learn_sparse_maze_from_random_transitions(t.SPARSE_TABULAR[kind](gamma), seed)
 
@@ -80,18 +95,25 @@ def figures() -> dict:
         "sparse-tabular-q": (sparse_tabular("q", 0.99), "test_tabular_learning_on_a_sparse_maze_needs_the_bootstrap", "== 1"),
         "sparse-tabular-q-gamma0": (sparse_tabular("q", 0.0), "(its control)", "<= 0.3"),
         "chain-convergence-error": (chain_convergence, "test_the_chain_reading_converges_to_v_star_on_a_2d_maze", "< 1e-3"),
-        "paper-bias-to-fixed-point": (lambda seed: paper_bias(seed, "fixed"), "test_the_paper_reading_under_uniform_behaviour_is_biased", "< 0.25"),
-        "paper-bias-to-v-star": (lambda seed: paper_bias(seed, "v_star"), "test_the_paper_reading_under_uniform_behaviour_is_biased", "> 0.75"),
-        "sparse-deep-paper": (lambda seed: t.deep_sparse_maze("paper", seed=seed).success_rate, "test_deep_man_needs_its_bootstrap_on_a_sparse_maze", ">= 0.9"),
-        "sparse-deep-chain": (lambda seed: t.deep_sparse_maze("chain", seed=seed).success_rate, "test_deep_man_needs_its_bootstrap_on_a_sparse_maze", ">= 0.9"),
-        "sparse-deep-gamma0": (lambda seed: t.deep_sparse_maze("paper", gamma=0.0, seed=seed).success_rate, "test_deep_man_without_bootstrapping_fails_the_sparse_maze", "<= 0.6"),
-        "small-2d-man": (lambda seed: t.small_2d_maze("man", seed).success_rate, "test_deep_man_solves_a_small_2d_maze", ">= 0.9"),
-        "maze-3d-defaults": (lambda seed: t.maze_3d(man.Config.maze(), "relative", seed).success_rate, "test_the_maze_defaults_solve_a_3d_maze", ">= 0.9"),
-        "maze-3d-paper": (lambda seed: t.maze_3d(man.Config(), "paper", seed).success_rate, "test_the_papers_gamma_and_observation_do_not_solve_it_in_that_budget", "<= 0.7"),
+        "paper-bias-to-fixed-point": (lambda seed: paper_bias(seed, "fixed"), "test_the_paper_reading_under_uniform_behaviour_is_biased", "< 0.35"),
+        "paper-bias-to-v-star": (lambda seed: paper_bias(seed, "v_star"), "test_the_paper_reading_under_uniform_behaviour_is_biased", "> 0.7"),
+        "sparse-deep-paper": (lambda seed: sparse(seed, "paper")[0], "test_deep_man_needs_its_bootstrap_on_a_sparse_maze", ">= 0.8"),
+        "sparse-deep-paper-value": (lambda seed: sparse(seed, "paper")[1], "(the same test)", ">= 1"),
+        "sparse-deep-chain": (lambda seed: sparse(seed, "chain")[0], "test_deep_man_needs_its_bootstrap_on_a_sparse_maze", ">= 0.8"),
+        "sparse-deep-chain-value": (lambda seed: sparse(seed, "chain")[1], "(the same test)", ">= 1"),
+        "sparse-deep-gamma0": (lambda seed: sparse(seed, "paper", 0.0)[0], "(success at γ 0: not asserted)", "-"),
+        "sparse-deep-gamma0-value": (lambda seed: sparse(seed, "paper", 0.0)[1], "test_deep_man_without_bootstrapping_fails_the_sparse_maze", "<= 0.5"),
+        "small-2d-man": (lambda seed: t.small_2d_maze("man", seed).success_rate, "test_deep_man_solves_a_small_2d_maze", ">= 0.85"),
+        "maze-3d-defaults": (lambda seed: t.maze_3d(man.Config.maze(), "relative", seed).success_rate, "test_the_maze_defaults_solve_a_3d_maze", ">= 0.85"),
+        "maze-3d-paper": (lambda seed: t.maze_3d(man.Config(), "paper", seed).success_rate, "test_the_papers_gamma_and_observation_do_not_solve_it_in_that_budget", "<= 0.75"),
         "coupled-man": (lambda seed: t.coupled("man", 1, seed), "test_man_coordinates_coupled_sub_actions_that_independent_heads_cannot", ">= 0.9"),
         "coupled-branch": (lambda seed: t.coupled("branch", 1, seed), "(its control)", "<= 0.4"),
-        "uncoupled-man": (lambda seed: t.coupled("man", None, seed), "test_on_the_uncoupled_maze_independent_heads_do_as_well", ">= 0.85"),
+        "uncoupled-man": (lambda seed: t.coupled("man", None, seed), "test_on_the_uncoupled_maze_independent_heads_do_as_well", ">= 0.7"),
         "uncoupled-branch": (lambda seed: t.coupled("branch", None, seed), "test_on_the_uncoupled_maze_independent_heads_do_as_well", ">= 0.85"),
+        "paste-learned": (lambda seed: pasted(seed)["learned"], "test_the_pasted_block_runs_alone_and_its_loop_learns_a_maze", ">= 0.75"),
+        "paste-untrained": (lambda seed: pasted(seed)["untrained"], "(its control)", "<= 0.3"),
+        "reach-man": (lambda seed: loco.reach("man", seed=seed), "test_man_learns_a_small_discretised_box_task", ">= -9"),
+        "reach-untrained": (lambda seed: loco.reach("man", steps=0, seed=seed), "(its control)", "<= -20"),
     }
 
 

@@ -5,8 +5,8 @@
     python tests/mutate.py --only soft-update-never hard-copy-never
     python tests/mutate.py --list          # names and what each one breaks
 
-Each mutant is a small source edit of ``man.py`` or ``envs.py`` (an exact text and its
-replacement), applied to a throw-away copy of the checkout (every file git tracks or would
+Each mutant is a small source edit of one file (``man.py``, ``envs.py``, ``cli.py`` or a
+benchmark: an exact text and its replacement), applied to a throw-away copy of the checkout (every file git tracks or would
 track). The copy then runs ``python -m pytest -x`` with the project's own settings, so the
 ``slow`` tests stay out, exactly as the README's test command. A mutant names the tests most
 likely to catch it; those run first, and only if they all pass does the whole default run
@@ -51,19 +51,19 @@ def mutant(name, what, file, old, new, *hint, more=()):
 DEEP, TARGETS, TABULAR = "tests/test_deep.py", "tests/test_targets.py", "tests/test_tabular.py"
 LEARNING, RESUME, REPLAY = "tests/test_learning.py", "tests/test_resume.py", "tests/test_replay.py"
 ENVS, STACK, ATARI = "tests/test_envs.py", "tests/test_stack.py", "tests/test_atari.py"
-TRAINING = "tests/test_training.py"
+TRAINING, LOCOMOTION, REFERENCE = "tests/test_training.py", "tests/test_locomotion.py", "tests/test_reference.py"
 
 MUTANTS = [
     # -- the target network ---------------------------------------------------------------
     mutant("soft-update-never", "the soft target update does nothing (the authors' bug)", "man.py",
-           "            theta_target.lerp_(theta, self.tau)  # θ⁻ + τ (θ − θ⁻)",
-           "            pass  # θ⁻ + τ (θ − θ⁻)", DEEP),
+           "        theta_target.lerp_(theta, tau)  # θ⁻ + τ (θ − θ⁻)",
+           "        pass  # θ⁻ + τ (θ − θ⁻)", DEEP),
     mutant("hard-copy-never", "the hard target copy never happens", "man.py",
-           "                self.q_target.load_state_dict(self.q_online.state_dict())",
-           "                pass", DEEP),
+           "    q_target.load_state_dict(q_online.state_dict())",
+           "    pass", DEEP),
     mutant("tau-wrong", "the soft update uses 1 - τ instead of τ", "man.py",
-           "theta_target.lerp_(theta, self.tau)",
-           "theta_target.lerp_(theta, 1 - self.tau)", DEEP),
+           "theta_target.lerp_(theta, tau)",
+           "theta_target.lerp_(theta, 1 - tau)", DEEP),
     mutant("tau-not-passed", "Config.tau never reaches the agent", "man.py",
            "gamma=config.gamma, tau=config.tau,",
            "gamma=config.gamma, tau=0.005,", TRAINING),
@@ -374,10 +374,63 @@ MUTANTS = [
     mutant("reference-target-evaluates-by-online", "the reference target evaluates with the online nets", "man.py",
            "v_next = torch.stack([q_target(j, s_next, A_next)", "v_next = torch.stack([q_online(j, s_next, A_next)", DEEP),
     mutant("masks-ignored", "masked() lets the invalid actions through", "man.py",
-           "return q if valid is None else q.masked_fill(~valid[..., : q.shape[-1]], -math.inf)", "return q", DEEP),
+           "return q if valid_k is None else q.masked_fill(~valid_k, -math.inf)", "return q", DEEP),
     mutant("flat-q-gamma-ignored", "flat tabular Q-learning's target ignores its γ", "man.py",
            "y = float(reward) + self.gamma * (1 - float(terminated)) * self.q(next_state).max()",
            "y = float(reward) + 1.0 * (1 - float(terminated)) * self.q(next_state).max()", LEARNING),
+    mutant("codes-dropped-for-random-sub-actions", "a sub-action drawn at random never enters the later levels' u^k",
+           "man.py", "            a[:, k] = a_k\n            if k < self.n - 1 and net.enriched:",
+           "            drawn = not torch.is_tensor(a_k)\n            a[:, k] = a_k\n"
+           "            if k < self.n - 1 and net.enriched and not drawn:", REFERENCE),
+    mutant("reference-uses-the-engineering", "the reference block calls masked(), which only the engineering part has",
+           "man.py", "    return double_q(masked_values(q_online(k, s, prefix), valid_k), q_target(k, s, prefix))",
+           "    return double_q(masked(q_online(k, s, prefix), valid_k), q_target(k, s, prefix))", REFERENCE),
+    mutant("reference-code-reading-uses-greedy-prefix", "the reference's code reading bootstraps along the greedy chain",
+           "man.py", "        return man_target(r, terminated, gamma, v_next)  # u^j_{t+1} = (s_{t+1}, a^{1:j-1}_t)",
+           "        return reference_man_target(q_online, q_target, r, s_next, terminated, gamma, valid_next)", REFERENCE),
+    mutant("reference-chain-v1-with-prefix", "the reference's chain reading reads V^1(s') at level 2", "man.py",
+           "    return chain_target(r, terminated, gamma, v_now, v_next[:, 0])", "    return chain_target(r, terminated, gamma, v_now, v_next[:, 1])",
+           REFERENCE),
+    mutant("reference-loss-mean-over-heads", "the reference loss averages over the heads", "man.py",
+           "    return td_loss(q_taken, y, reduction=\"none\").mean(dim=0).sum()  # the mean over B, the sum over k",
+           "    return td_loss(q_taken, y)  # the mean over B, the sum over k", REFERENCE),
+    mutant("reference-explores-without-codes", "the reference's ε-greedy chain reads Q^k at a zero prefix", "man.py",
+           "else q(k, s[None], a).argmax(dim=-1)[0]", "else q(k, s[None], torch.zeros_like(a)).argmax(dim=-1)[0]", REFERENCE),
+    mutant("reference-loop-no-target-update", "reference_train never updates the target networks", "man.py",
+           "            soft_update(q_target, q_online, tau)\n    return q_online", "            pass\n    return q_online", REFERENCE),
+    mutant("checkpoint-format-not-checked", "a checkpoint of another format resumes", "cli.py",
+           "        if not isinstance(state, dict) or state.get(\"format\") != man.CHECKPOINT_FORMAT:",
+           "        if not isinstance(state, dict):", RESUME),
+    # -- Box actions discretised, locomotion ----------------------------------------------
+    mutant("bins-off-by-one", "the K values are spaced by 1/K, not 1/(K - 1)", "envs.py",
+           "steps = np.arange(self.bins) / (self.bins - 1)", "steps = np.arange(self.bins) / self.bins", LOCOMOTION),
+    mutant("bins-ends-left-out", "the values are the K midpoints of K equal parts: neither end is one", "envs.py",
+           "steps = np.arange(self.bins) / (self.bins - 1)", "steps = (np.arange(self.bins) + 0.5) / self.bins", LOCOMOTION,
+           more=(("        values[:, -1] = high  # exactly high", "        # exactly high"),)),
+    mutant("bins-dimension-order", "sub-action k sets the dimensions in reverse order", "envs.py",
+           "return self.values[np.arange(len(index)), index].reshape(self.box.shape)",
+           "return self.values[np.arange(len(index))[::-1], index].reshape(self.box.shape)", LOCOMOTION),
+    mutant("replay-actions-dropped", "an unpickled Replayed env is reset, its actions since not played again", "envs.py",
+           "            for action in state[\"actions\"]:\n                self.step(action)",
+           "            pass", LOCOMOTION),
+    mutant("replay-rng-dropped", "an unpickled Replayed env resets from a fresh RNG, not the saved one", "envs.py",
+           "            self.env.unwrapped.np_random.bit_generator.state = rng", "            pass", LOCOMOTION),
+    mutant("bullet-no-warm-reset", "a new locomotion env's first episode is its first reset ever", "envs.py",
+           "        with no_banner():\n            self.reset()", "        pass", LOCOMOTION),
+    mutant("bullet-contact-threshold-kept", "a locomotion env keeps the contact threshold a stacking env set", "envs.py",
+           "        self.env.unwrapped._p.setPhysicsEngineParameter(contactBreakingThreshold=self.CONTACT_BREAKING)",
+           "        pass", LOCOMOTION),
+    mutant("eval-steps-ignored", "an evaluation stops after its episodes, whatever eval_steps asks", "man.py",
+           "    while i < episodes or steps < min_steps:", "    while i < episodes:", TRAINING),
+    mutant("success-said-where-unknown", "an env with no is_success reports a success of 0", "man.py",
+           '    return None if "is_success" not in info else bool(info["is_success"])',
+           '    return bool(info.get("is_success", False))', LOCOMOTION),
+    mutant("module-not-from-cwd", "man train module:Env-v0 does not import module from the current folder", "cli.py",
+           "        sys.path.insert(0, os.getcwd())  # 'module:Env-v0'", "        pass  # 'module:Env-v0'",
+           "tests/test_cli.py::test_module_colon_id_imports_the_module_from_the_current_folder"),
+    mutant("portable-kernels-not-restarted", "--portable-kernels does not start the command again on them", "cli.py",
+           "        os.execve(sys.executable, sys.orig_argv, {**os.environ, **PORTABLE_KERNELS})", "        pass",
+           "tests/test_cli.py::test_portable_kernels_restart_the_command_on_them_and_a_resume_keeps_them"),
     # -- the GPU path and its check --------------------------------------------------------
     mutant("missing-gpu-blamed-on-the-run", "man eval --device cuda without a GPU says the run does not fit", "cli.py",
            "        man.check_device(device)  # a device this machine lacks is not the run's fault",
@@ -433,7 +486,8 @@ def pytest_run(root: Path, args, timeout) -> tuple[str, str]:
     nothing about the mutant: a hint that names no test, a usage error)."""
     env = {**os.environ, "PYTHONPATH": str(root), "PYTHONDONTWRITEBYTECODE": "1"}
     try:
-        done = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *args],
+        # -n 0: one process per mutant (the mutants themselves run --jobs at a time)
+        done = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-n", "0", "-p", "no:cacheprovider", *args],
                               cwd=root, env=env, capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired:  # a mutant that hangs a test is caught, but say so
         return "failed", f"(a test ran past {timeout} s)"

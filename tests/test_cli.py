@@ -16,6 +16,7 @@ import torch
 from typer.testing import CliRunner
 
 import cli
+import envs
 import man
 
 runner = CliRunner()
@@ -170,6 +171,39 @@ def test_module_colon_id_imports_the_module_from_the_current_folder(tmp_path):
     for command in (["train", "mygame:mygame/Match-v0", "--out", "run", *SHORT], ["eval", "run", "--episodes", "1"]):
         done = subprocess.run([str(script), *command], cwd=tmp_path, env=env, capture_output=True, text=True)
         assert done.returncode == 0, done.stderr
+
+
+def test_portable_kernels_restart_the_command_on_them_and_a_resume_keeps_them(tmp_path):
+    """--portable-kernels: the man command starts again with ATEN_CPU_CAPABILITY=default and
+    MKL_CBWR=COMPATIBLE set, and gives the run of a process started with them; so does its resume."""
+    script = Path(sys.executable).with_name("man")
+    if not script.is_file():
+        pytest.skip("no man console script beside this python")
+    plain = {key: value for key, value in os.environ.items() if key not in cli.PORTABLE_KERNELS}
+    short = ["train", "maze", "--dims", "3", *SHORT, "--steps", "400"]
+    subprocess.run([str(script), *short, "--portable-kernels", "--steps", "300", "--out", str(tmp_path / "a")],
+                   env=plain, check=True, capture_output=True)
+    subprocess.run([str(script), "train", "--resume", str(tmp_path / "a"), "--steps", "400"], env=plain, check=True,
+                   capture_output=True)
+    subprocess.run([str(script), *short, "--out", str(tmp_path / "b")], env={**plain, **cli.PORTABLE_KERNELS},
+                   check=True, capture_output=True)
+    config = json.loads((tmp_path / "a" / "config.json").read_text())
+    assert config["portable_kernels"] and config["machine"]["cpu_capability"] == "DEFAULT"
+    assert config["machine"]["MKL_CBWR"] == "COMPATIBLE" and "resumed_on" not in config
+    assert (tmp_path / "a" / "metrics.csv").read_bytes() == (tmp_path / "b" / "metrics.csv").read_bytes()
+    in_process = man_("train", "maze", "--portable-kernels", "--steps", 10, "--out", tmp_path / "c")
+    assert in_process.exit_code == 2 and "must be set before torch starts" in in_process.stderr
+
+
+def test_the_readme_python_example_is_man_train_maze(tmp_path):
+    """README, *Python API*: man.train with Config.maze() on MazeEnv(obs="relative") is the run of
+    'man train maze', here on a short budget: the same final evaluation."""
+    result = man_("train", "maze", "--dims", 3, "--steps", 1_500, "--eval-episodes", 10, "--out", tmp_path / "r", "--quiet")
+    assert result.exit_code == 0, result.output
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    config = man.Config.maze(steps=1_500, eval_episodes=10)
+    final = man.train(lambda: envs.MazeEnv(dims=3, obs="relative"), **dataclasses.asdict(config)).final
+    assert (final.mean_return, final.success_rate) == (summary["mean_return"], summary["success_rate"])
 
 
 BAD_TRAIN = {

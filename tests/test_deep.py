@@ -62,17 +62,36 @@ def separate_mlps(net: man.QNetworks):
 
 def reference_of(net: man.QNetworks) -> man.ReferenceQNetworks:
     """The plain networks of man.ReferenceQNetworks with the weights copied out of the stacked,
-    padded module (flat observations, no torso)."""
+    padded module (flat observations; no torso, or the shared first layer)."""
+    shared = isinstance(net.torso, man.MLPTorso)
     hidden = tuple(weight.shape[2] for weight in net.weights[:-1])
-    reference = man.ReferenceQNetworks(net.features, net.nvec, hidden)
-    for k, head in enumerate(reference.heads):
-        linears = [m for m in head if isinstance(m, nn.Linear)]
-        for linear, weight, bias in zip(linears, net.weights, net.biases):
-            w_out, w_in = linear.weight.shape
-            with torch.no_grad():
+    obs_dim = net.torso.linear.in_features if shared else net.features
+    reference = man.ReferenceQNetworks(obs_dim, net.nvec, (net.features, *hidden) if shared else hidden, shared_torso=shared)
+    with torch.no_grad():
+        if shared:
+            reference.torso[0].weight.copy_(net.torso.linear.weight)
+            reference.torso[0].bias.copy_(net.torso.linear.bias)
+        for k, head in enumerate(reference.heads):
+            linears = [m for m in head if isinstance(m, nn.Linear)]
+            for linear, weight, bias in zip(linears, net.weights, net.biases):
+                w_out, w_in = linear.weight.shape
                 linear.weight.copy_(weight[k, :w_in, :w_out].T)
                 linear.bias.copy_(bias[k, 0, :w_out])
     return reference
+
+
+def stacked_like(net: man.QNetworks, reference: man.ReferenceQNetworks, grad=False) -> list[torch.Tensor]:
+    """The reference networks' weights (or their gradients) laid out as ``net.parameters()``:
+    the shared torso's, then each layer's stacked weights and biases, zero in the padding."""
+    value = (lambda p: p.grad) if grad else (lambda p: p.detach())
+    torso = [value(reference.torso[0].weight), value(reference.torso[0].bias)] if isinstance(net.torso, man.MLPTorso) else []
+    weights, biases = [torch.zeros_like(w) for w in net.weights], [torch.zeros_like(b) for b in net.biases]
+    for k, head in enumerate(reference.heads):
+        for layer, linear in enumerate(m for m in head if isinstance(m, nn.Linear)):
+            w_out, w_in = linear.weight.shape
+            weights[layer][k, :w_in, :w_out] = value(linear.weight).T
+            biases[layer][k, 0, :w_out] = value(linear.bias)
+    return [*torso, *weights, *biases]
 
 
 def test_stacked_networks_equal_the_reference_networks():

@@ -5,6 +5,7 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
 import cli
 import envs
@@ -12,6 +13,8 @@ import man
 
 sys.path.insert(0, str(cli.TABULAR))
 import _common  # noqa: E402  (tabular/_common.py: random transitions, greedy success from every cell)
+
+pytestmark = pytest.mark.learning
 
 
 def run_tabular(agent, env, episodes):
@@ -54,11 +57,13 @@ def tabular_q(seed):
 def test_tabular_maq_solves_a_2d_maze(target):
     """Not the ``code`` reading: it bootstraps Q^1 from Q^2 at s_{t+1} with the transition's own
     a^1, which is not the greedy chain, and here it fails 4 seeds in 5 after 300 and 3000
-    episodes (measured; the tabular/ experiments study why)."""
+    episodes (measured; the tabular/ experiments study why). The paper and chain readings
+    succeed at seeds 0–4 (bench/learning_spread.py; numpy only, every kernel path alike)."""
     assert tabular_2d(tabular_maq(target), seed=0) == 1.0
 
 
 def test_flat_tabular_q_solves_a_2d_maze():
+    """Succeeds at seeds 0–4 (bench/learning_spread.py)."""
     assert tabular_2d(tabular_q, seed=0) == 1.0
 
 
@@ -77,7 +82,8 @@ SPARSE_TABULAR = {"chain": lambda gamma: man.TabularMAQ((3, 3), 0.5, gamma, 0.0,
 
 def test_tabular_learning_on_a_sparse_maze_needs_the_bootstrap():
     """With goal-only reward the myopic policy knows only the cells next to the target and the
-    walls, so γ = 0 succeeds from few cells (measured: 0.14); γ = 0.99 from every one. The
+    walls, so γ = 0 succeeds from few cells (measured over seeds 0–4: 0.14 every time; numpy
+    only, the same on every kernel path); γ = 0.99 from every one. The
     chain reading and flat Q-learning are off-policy; the paper reading under this uniform
     behaviour is not (its bias, tabular/convergence.py) and is left out."""
     for make in SPARSE_TABULAR.values():
@@ -85,22 +91,44 @@ def test_tabular_learning_on_a_sparse_maze_needs_the_bootstrap():
         assert learn_sparse_maze_from_random_transitions(make(0.0)) <= 0.3
 
 
-def deep_sparse_maze(target="paper", gamma=0.99, agent="man", seed=0):
-    """Random starts, a fixed target (2, 7) on a 10 x 10 grid, goal-only reward, 6k steps."""
-    make = lambda: envs.MazeEnv(2, size=10, max_steps=30, target=(2, 7), reward="sparse")  # noqa: E731
-    return man.train(make, agent=agent, target=target, gamma=gamma, steps=6_000, eval_every=0, eval_episodes=100,
-                     learning_starts=500, eps_decay_steps=3_000, hidden=(64, 64), lr=1e-3, seed=seed).final
+SPARSE_TARGET = (2, 7)
+# the 34 cells of the 10 x 10 grid that are 8 steps or more from the target
+FAR = [(x, y) for x in range(10) for y in range(10) if abs(x - 2) + abs(y - 7) >= 8]
+
+
+def deep_sparse_maze(target="paper", gamma=0.99, agent="man", seed=0) -> tuple[float, float]:
+    """Random starts, a fixed target (2, 7) on a 10 x 10 grid, goal-only reward (+100 at the
+    target, −10 off the grid), 6k steps. Returns the greedy success over 100 held-out episodes,
+    and the mean over the cells of FAR of ``max_a Q^1(s, a)``: the value that only the bootstrap
+    carries back (Q* is γ^7 x 100 = 93 there at γ 0.99, 0 at γ 0; 6k steps reach a part of it).
+    Success alone cannot tell the two apart: what a myopic agent learns at the target's
+    neighbours generalises, and from random starts γ = 0 succeeded 0.11 to 0.79 of the time
+    over the seeds and kernel paths below."""
+    make = lambda **start: envs.MazeEnv(2, size=10, max_steps=30, target=SPARSE_TARGET, reward="sparse", **start)  # noqa: E731
+    result = man.train(make, agent=agent, target=target, gamma=gamma, steps=6_000, eval_every=0, eval_episodes=100,
+                       learning_starts=500, eps_decay_steps=3_000, hidden=(64, 64), lr=1e-3, seed=seed)
+    net = result.agent.q_online
+    s = torch.as_tensor(np.stack([make(start=cell).reset()[0] for cell in FAR]))
+    with torch.no_grad():
+        values = net(net.enrich(s, torch.zeros((len(FAR), 2), dtype=torch.long)))[0].max(dim=-1).values  # V^1(s)
+    return result.final.success_rate, float(values.mean())
 
 
 @pytest.mark.parametrize("target", ["paper", "chain"])
 def test_deep_man_needs_its_bootstrap_on_a_sparse_maze(target):
-    """Measured, seed 0: 1.00 greedy success at γ = 0.99 (both readings), 0.23 at γ = 0."""
-    assert deep_sparse_maze(target).success_rate >= 0.9
+    """Measured over seeds 0–4 and four kernel paths (bench/learning_spread.py): success 1.00
+    (paper) and 0.91 to 1.00 (chain); the far cells' value 5.6 to 15.7 (paper) and 1.9 to 3.3
+    (chain, whose Q^1 learns from Q^2 of the same step)."""
+    success, far_value = deep_sparse_maze(target)
+    assert success >= 0.8 and far_value >= 1.0
 
 
 def test_deep_man_without_bootstrapping_fails_the_sparse_maze():
-    """The control: γ = 0 learns where the +100 is from its neighbours only."""
-    assert deep_sparse_maze("paper", gamma=0.0).success_rate <= 0.6
+    """The control: γ = 0 learns where the +100 is from the target's neighbours only, and the
+    value of the far cells stays at 0: measured as above, −0.06 to 0.12 (its success from
+    random starts: 0.11 to 0.79)."""
+    _, far_value = deep_sparse_maze("paper", gamma=0.0)
+    assert far_value <= 0.5
 
 
 def small_2d_maze(agent="man", seed=0) -> man.Evaluation:
@@ -112,9 +140,10 @@ def small_2d_maze(agent="man", seed=0) -> man.Evaluation:
 
 def test_deep_man_solves_a_small_2d_maze():
     """Greedy success over 100 held-out episodes. A budget of its own: lr 1e-3 learns this
-    small maze within 6k steps, the default 1e-4 (chosen for 30k steps on larger mazes) does not."""
+    small maze within 6k steps, the default 1e-4 (chosen for 30k steps on larger mazes) does not.
+    Measured over seeds 0–4 and four kernel paths (bench/learning_spread.py): 0.94 to 1.00."""
     final = small_2d_maze("man", seed=0)
-    assert final.success_rate >= 0.9, final
+    assert final.success_rate >= 0.85, final
 
 
 def maze_3d(config: man.Config, obs: str, seed=0) -> man.Evaluation:
@@ -124,14 +153,15 @@ def maze_3d(config: man.Config, obs: str, seed=0) -> man.Evaluation:
 
 
 def test_the_maze_defaults_solve_a_3d_maze():
-    """``man train maze --dims 3 --steps 16000``: γ 0.5 and the relative observation. Measured,
-    seed 0: 0.99 greedy success."""
-    assert maze_3d(man.Config.maze(), "relative").success_rate >= 0.9
+    """``man train maze --dims 3 --steps 16000``: γ 0.5 and the relative observation. Measured
+    over seeds 0–4 and four kernel paths (bench/learning_spread.py): 0.93 to 0.99."""
+    assert maze_3d(man.Config.maze(), "relative").success_rate >= 0.85
 
 
 def test_the_papers_gamma_and_observation_do_not_solve_it_in_that_budget():
-    """The control: γ 0.99 and (position, target), the general defaults; measured: 0.46."""
-    assert maze_3d(man.Config(), "paper").success_rate <= 0.7
+    """The control: γ 0.99 and (position, target), the general defaults; measured as above:
+    0.13 to 0.59."""
+    assert maze_3d(man.Config(), "paper").success_rate <= 0.75
 
 
 def coupled(agent, max_moving, seed=0):
@@ -144,15 +174,18 @@ def coupled(agent, max_moving, seed=0):
 
 def test_man_coordinates_coupled_sub_actions_that_independent_heads_cannot():
     """One axis per step: both heads of branch want to move, and together they move too many.
-    Measured: MAN 1.00, branch 0.09 (MAN's paper reading: 0.35)."""
+    Measured over seeds 0–4 and four kernel paths (bench/learning_spread.py): MAN 0.98 to
+    1.00, branch 0.00 to 0.09 (MAN's paper reading, seed 0: 0.35)."""
     assert coupled("man", 1) >= 0.9
     assert coupled("branch", 1) <= 0.4
 
 
 def test_on_the_uncoupled_maze_independent_heads_do_as_well():
-    """The control: the same maze with no limit. Measured: MAN 0.95, branch 1.00."""
+    """The control: the same maze with no limit, where branch is as good as MAN or better.
+    Measured over seeds 0–4 and four kernel paths (bench/learning_spread.py): branch 0.97 to
+    1.00, MAN 0.84 to 1.00, branch − MAN −0.03 to 0.14 (on a 2-core AMD EPYC, seed 0: MAN 0.78)."""
     man_success, branch_success = coupled("man", None), coupled("branch", None)
-    assert min(man_success, branch_success) >= 0.85 and abs(man_success - branch_success) <= 0.1
+    assert branch_success >= 0.85 and man_success >= 0.7 and branch_success >= man_success - 0.1
 
 
 @pytest.mark.slow

@@ -252,8 +252,10 @@ def reach(agent="man", steps=3_000, seed=0) -> float:
                      lr=1e-3, eval_every=0, seed=seed).final.mean_return
 
 
+@pytest.mark.learning
 def test_man_learns_a_small_discretised_box_task():
-    """MAN on 3 dimensions of 5 values; the control: the same agent untrained, and the
-    uniformly random policy (measured here, 100 episodes: −29.9)."""
+    """MAN on 3 dimensions of 5 values; the control: the same agent untrained. Measured over
+    seeds 0–4 and four kernel paths (bench/learning_spread.py): MAN −5.1 to −3.7, untrained
+    −49.1 to −36.9 (the uniformly random policy: −30.3)."""
     assert reach("man") >= -9
     assert reach("man", steps=0) <= -20

@@ -33,7 +33,9 @@ def learn_uniform(agent, env, count, seed=0):
     return agent
 
 
+@pytest.mark.learning
 def test_the_chain_reading_converges_to_v_star_on_a_2d_maze():
+    """Measured over seeds 0–4 (bench/learning_spread.py): the largest error below 1e-6 every time."""
     env = _common.maze(2, 4)
     v_star = _common.value_iteration(env, GAMMA)
     agent = learn_uniform(man.TabularMAQ((3, 3), 0.5, GAMMA, 0.0, "chain"), env, 40_000)
@@ -74,10 +76,13 @@ def paper_reading_fixed_point(env, gamma):
     return {s: q1[index[s]].max() for s in cells}
 
 
+@pytest.mark.learning
 def test_the_paper_reading_under_uniform_behaviour_is_biased():
     """The reported bias: Q^1(s, a^1) averages over the behaviour's later sub-actions. The
-    learned V^1 sits near the biased fixed point computed by dynamic programming above
-    (measured: mean error 4.8 against its bias of 26 from V*), far from V*."""
+    learned V^1 sits near the biased fixed point computed by dynamic programming above, far
+    from V*. Measured over seeds 0–4 (bench/learning_spread.py; numpy only, the same on every
+    kernel path): its mean distance to the fixed point 0.13 to 0.26 of the bias (seed 0: 4.8
+    against a bias of 26), to V* 0.84 to 0.97."""
     import numpy as np
 
     env = _common.maze(2, 4)
@@ -87,8 +92,8 @@ def test_the_paper_reading_under_uniform_behaviour_is_biased():
     assert bias > 10  # the fixed point itself is well below V*
     agent = learn_uniform(man.TabularMAQ((3, 3), 0.1, GAMMA, 0.0, "paper"), env, 40_000)
     learned = {s: agent.q(s).max() for s in v_star}
-    assert np.mean([abs(learned[s] - biased[s]) for s in v_star]) < 0.25 * bias
-    assert np.mean([abs(learned[s] - v_star[s]) for s in v_star]) > 0.75 * bias
+    assert np.mean([abs(learned[s] - biased[s]) for s in v_star]) < 0.35 * bias
+    assert np.mean([abs(learned[s] - v_star[s]) for s in v_star]) > 0.7 * bias
 
 
 @pytest.mark.parametrize("name", sorted(cli.tabular_experiments()))

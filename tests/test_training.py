@@ -164,6 +164,15 @@ def test_evaluation_episodes_differ_from_each_other_and_repeat_from_one_evaluati
     assert [tuple(episode[0]) for episode in env.episodes[40:]] != starts  # the seed chooses them
 
 
+def test_an_evaluation_of_min_steps_plays_whole_episodes_until_that_many_steps():
+    """The locomotion protocol (Config.eval_steps): 50 steps of 3-step episodes are 17 whole
+    episodes (51 steps); min_steps 0 plays the episodes asked for."""
+    agent = walk_trainer(Walk(truncate_at=3)).agent
+    assert man.evaluate(agent, Walk(truncate_at=3), 1, seed=0, min_steps=50).episodes == 17
+    assert man.evaluate(agent, Walk(truncate_at=3), 20, seed=0, min_steps=50).episodes == 20
+    assert man.evaluate(agent, Walk(truncate_at=3), 4, seed=0).episodes == 4
+
+
 def test_evaluation_is_greedy_whatever_the_training_epsilon():
     agent = man.Agent(obs_dim=4, nvec=(3, 3), hidden=(8,), seed=0)
     agent.epsilon = 1.0  # as at the start of training
