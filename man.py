@@ -1390,12 +1390,12 @@ class Config:
     def locomotion(cls, **overrides) -> "Config":
         """Continuous control with each action dimension discretised (``man train ENV --bins K``,
         the PyBullet locomotion benchmark): the published BDQN settings (Tavakoli et al.
-        2018) where a sweep kept them, and the benchmark's protocol: 300k steps; batch 64,
-        replay 100k, learning from 10k, ε 1 → 0.05 over 50k steps, a hard target copy every
-        2,000 updates; after every 10k steps an evaluation of at least 5,000 steps at ε 0.001.
-        Chosen by the sweep of REPRODUCTION.md, *Beyond the paper: continuous control*."""
-        return cls(**{"steps": 300_000, "batch_size": 64, "buffer_size": 100_000, "learning_starts": 10_000,
-                      "eps_end": 0.05, "eps_decay_steps": 50_000, "target_update_every": 2_000,
+        2018) and protocol, with Adam 3e-4 and the MSE loss chosen by a sweep (REPRODUCTION.md,
+        *Beyond the paper: continuous control*): 300k steps; batch 64, replay 100k, learning
+        from 10k, ε 1 → 0.05 over 50k steps, a hard target copy every 2,000 updates; after
+        every 10k steps an evaluation of at least 5,000 steps at ε 0.001."""
+        return cls(**{"steps": 300_000, "lr": 3e-4, "loss": "mse", "batch_size": 64, "buffer_size": 100_000,
+                      "learning_starts": 10_000, "eps_end": 0.05, "eps_decay_steps": 50_000, "target_update_every": 2_000,
                       "eval_every": 10_000, "eval_episodes": 1, "eval_steps": 5_000, "eval_epsilon": 0.001,
                       **overrides})
 
