@@ -1283,71 +1283,90 @@ def check_flat_head(joint_actions, width, memory):
 
 @dataclass
 class Config:
-    """Every setting of a run. Defaults follow the paper (Section V-A) except where noted."""
+    """Every setting of a run. Defaults follow the paper (Section V-A) except where noted.
+
+    Each field's docstring is its one declaration: the first paragraph is the help of its
+    ``man train`` option and its row in the README's table of options (harness/settings.py
+    reads it; a test holds the table to it)."""
 
     agent: str = "man"
-    """``man``, ``dqn``, ``ddqn`` or ``branch`` (the ablation without the enriched state)."""
+    """The agent: ``man``; the flat baselines ``dqn`` and ``ddqn`` (Double DQN); or ``branch``,
+    MAN without the enriched state (independent heads on a shared torso)."""
     target: str = "paper"
-    """Reading of the MAN target: ``paper`` (Algorithm 1), ``code`` (the authors'), ``chain``."""
+    """Reading of the MAN target: ``paper`` (Algorithm 1), ``code`` (the authors' code) or
+    ``chain`` (Definition 3) (README: 'The target')."""
     steps: int = 30_000
-    """Environment steps. Smaller than a paper run so that a 6-D maze takes minutes."""
+    """Environment steps (the maze: 60,000; its sparse reward and any other env: 30,000).
+
+    Smaller than a paper run, so that a 6-D maze takes minutes."""
     hidden: tuple[int, ...] = (128, 128)
-    """Hidden widths of each Q-network's head. The paper: 256-512-256 (``Config.paper()``)."""
+    """Hidden widths of each Q-network's head, comma-separated (Atari: 512, after the Nature CNN).
+
+    The paper's maze networks: 256-512-256 (``Config.paper()``)."""
     shared_torso: bool = False
-    """One torso for all sub-action heads: a Nature CNN for frames, the first hidden layer
-    for flat observations (``branch`` always shares)."""
+    """One torso for all sub-action heads: the Nature CNN on frames, the first hidden layer on
+    flat observations (``branch`` always shares)."""
     lr: float = 1e-4
-    """Adam learning rate: the best of a sweep over 3e-5..3e-3 for all four agents on the 4-D
-    maze (REPRODUCTION.md). The authors' maze code: 1e-3 for MAN, 1e-5 for DQN."""
+    """Adam learning rate.
+
+    The best of a sweep over 3e-5..3e-3 for all four agents on the 4-D maze (REPRODUCTION.md).
+    The authors' maze code: 1e-3 for MAN, 1e-5 for DQN."""
     adam_eps: float = 1e-8
-    """Adam's ε (PyTorch's default; Atari: 1.5e-4)."""
+    """Adam's ε (Atari: 1.5e-4)."""
     gamma: float = 0.99
-    """Discount."""
+    """Discount γ (the maze's 0.5 is for its shaped reward; ``--reward sparse``, stack, Atari and
+    any other env: 0.99)."""
     tau: float = 0.005
-    """Soft target update θ⁻ ← τθ + (1 − τ)θ⁻ after every update."""
+    """Soft target update θ⁻ ← τθ + (1 − τ)θ⁻ after every gradient step."""
     target_update_every: int = 0
-    """If > 0: hard target copy every that many updates instead of the soft update."""
+    """If > 0: a hard target copy every that many updates instead of the soft update."""
     batch_size: int = 32
     """Minibatch size B."""
     buffer_size: int = 100_000
     """Replay capacity."""
     learning_starts: int = 1_000
     """The burn-in: steps of uniformly random (valid) actions before the first update; ε
-    decays from there. The authors' code: a 10k random burn-in."""
+    decays from there.
+
+    The authors' code: a 10k random burn-in."""
     train_every: int = 1
     """Environment steps per gradient update."""
     eps_start: float = 1.0
-    """ε at the end of the burn-in, step ``learning_starts``."""
+    """ε when the burn-in ends and the decay begins."""
     eps_end: float = 0.1
     """ε after the decay."""
     eps_decay_steps: int = 10_000
-    """Steps of the linear decay of ε, from step ``learning_starts`` on."""
+    """Steps of the linear decay of ε, from the end of the burn-in on."""
     explore: str = "sub"
-    """ε-greedy per sub-action (``sub``, Algorithm 1) or per joint action (``joint``, one
-    draw: the whole action random or the whole greedy chain). The flat agents: the same."""
+    """ε-greedy per sub-action (``sub``, Algorithm 1) or per joint action (``joint``: the whole
+    action random or the whole greedy chain, as DQN explores)."""
     loss: str = "huber"
-    """``huber`` or ``mse``. The paper uses MSE; Huber learns the maze far better (README,
-    *Defaults that depart from the paper*)."""
+    """The TD loss: ``huber`` or ``mse`` (the paper's).
+
+    Huber learns the maze far better (README, *Defaults that depart from the paper*)."""
     eval_every: int = 5_000
-    """Greedy evaluation every that many steps (0: only at the end)."""
+    """An evaluation every that many steps (0: only at the end)."""
     eval_episodes: int = 100
-    """Episodes of each greedy evaluation."""
+    """Episodes per evaluation."""
     eval_steps: int = 0
-    """If > 0, each evaluation goes on, whole episodes, until it has played at least this many
-    steps too (the protocol of the locomotion benchmark: 5,000 steps, :meth:`locomotion`)."""
+    """If > 0, each evaluation also plays whole episodes until this many steps (the locomotion
+    benchmark: 5000)."""
     eval_epsilon: float = 0.0
-    """ε of the evaluation episodes: 0 is greedy; the Atari protocol plays with 0.05."""
+    """ε of the evaluation episodes (0: greedy; the Atari protocol: 0.05)."""
     checkpoint_every: int = 0
-    """Emit a :class:`Checkpoint` event every that many steps (0: never); the caller saves
-    ``Trainer.state_dict()``."""
+    """A checkpoint every that many steps (0: only on Ctrl-C and at the end).
+
+    In Python, a :class:`Checkpoint` event every that many steps (0: never), whose receiver
+    saves ``Trainer.state_dict()``."""
     eval_seed: int = 1_000_000
-    """Evaluation episode i resets its env with seed ``eval_seed + i``: every evaluation, of
-    every run and agent, sees the same episodes."""
+    """Evaluation episode i resets its env with seed EVAL_SEED + i.
+
+    Every evaluation, of every run and agent, sees the same episodes."""
     seed: int = 0
     """Seeds the weights, exploration, replay sampling and the training env."""
     compile: bool = False
-    """Compile the update with ``torch.compile`` (a GPU: CUDA graphs): faster once compiled,
-    after seconds to minutes of compiling; results equal to float rounding, not bit for bit."""
+    """Compile the update with ``torch.compile`` (a GPU: CUDA graphs): faster after seconds to
+    minutes of compiling; results equal to float rounding, not bit for bit (README: 'Speed')."""
     device: str = "auto"
     """``auto`` (cuda when available), ``cpu`` or ``cuda``."""
 

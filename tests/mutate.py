@@ -5,8 +5,8 @@
     python tests/mutate.py --only soft-update-never hard-copy-never
     python tests/mutate.py --list          # names and what each one breaks
 
-Each mutant is a small source edit of one file (``man.py``, ``envs.py``, ``cli.py`` or a
-benchmark: an exact text and its replacement), applied to a throw-away copy of the checkout (every file git tracks or would
+Each mutant is a small source edit of one file (``man.py``, ``envs.py``, ``cli.py``, a module
+of ``harness/`` or a benchmark: an exact text and its replacement), applied to a throw-away copy of the checkout (every file git tracks or would
 track). The copy then runs ``python -m pytest -x`` with the project's own settings, so the
 ``slow`` tests stay out, exactly as the README's test command. A mutant names the tests most
 likely to catch it; those run first, and only if they all pass does the whole default run
@@ -398,7 +398,7 @@ MUTANTS = [
            "else q(k, s[None], a).argmax(dim=-1)[0]", "else q(k, s[None], torch.zeros_like(a)).argmax(dim=-1)[0]", REFERENCE),
     mutant("reference-loop-no-target-update", "reference_train never updates the target networks", "man.py",
            "            soft_update(q_target, q_online, tau)\n    return q_online", "            pass\n    return q_online", REFERENCE),
-    mutant("checkpoint-format-not-checked", "a checkpoint of another format resumes", "cli.py",
+    mutant("checkpoint-format-not-checked", "a checkpoint of another format resumes", "harness/runfolder.py",
            "        if not isinstance(state, dict) or state.get(\"format\") != man.CHECKPOINT_FORMAT:",
            "        if not isinstance(state, dict):", RESUME),
     # -- Box actions discretised, locomotion ----------------------------------------------
@@ -425,14 +425,38 @@ MUTANTS = [
     mutant("success-said-where-unknown", "an env with no is_success reports a success of 0", "man.py",
            '    return None if "is_success" not in info else bool(info["is_success"])',
            '    return bool(info.get("is_success", False))', LOCOMOTION),
-    mutant("module-not-from-cwd", "man train module:Env-v0 does not import module from the current folder", "cli.py",
+    mutant("module-not-from-cwd", "man train module:Env-v0 does not import module from the current folder",
+           "harness/environments.py",
            "        sys.path.insert(0, os.getcwd())  # 'module:Env-v0'", "        pass  # 'module:Env-v0'",
            "tests/test_cli.py::test_module_colon_id_imports_the_module_from_the_current_folder"),
     mutant("portable-kernels-not-restarted", "--portable-kernels does not start the command again on them", "cli.py",
            "        os.execve(sys.executable, sys.orig_argv, {**os.environ, **PORTABLE_KERNELS})", "        pass",
            "tests/test_cli.py::test_portable_kernels_restart_the_command_on_them_and_a_resume_keeps_them"),
+    # -- the CLI's own promises -----------------------------------------------------------
+    mutant("resume-keeps-replayed-rows", "a resumed run appends to metrics.csv: the rows after its checkpoint stay, "
+           "and come again", "harness/display.py",
+           '        self.metrics_file = open(self.folder.metrics, "w", newline="")',
+           '        self.metrics_file = open(self.folder.metrics, "a" if rows[0] else "w", newline="")', RESUME,
+           more=(('        self.metrics.writerows([["step", "episode", "return", "length", "success", *names], *self.metric_rows])',
+                  '        if not rows[0]:\n            self.metrics.writerow(["step", "episode", "return", "length", "success", *names])'),)),
+    mutant("checkpoint-not-atomic", "checkpoint.pt is written in place: a crash half way leaves half a checkpoint",
+           "harness/runfolder.py", "    torch.save(obj, tmp)\n    os.replace(tmp, path)", "    torch.save(obj, path)",
+           "tests/test_resume.py::test_a_crash_while_writing_keeps_the_previous_checkpoint"),
+    mutant("compare-reuses-changed-run", "man compare reuses a finished run whose settings differ from its own",
+           "harness/jobs.py", "    changed = changed_setting(record, job)\n    if changed is not None:",
+           "    changed = changed_setting(record, job)\n    if False:",
+           "tests/test_cli.py::test_compare_reuses_finished_runs_and_plot_redraws"),
+    mutant("progress-line-never-printed", "where stdout is not a terminal, no progress line comes until the end",
+           "harness/display.py", "        if self.log_every is None or now - self.last_line[0] < self.log_every:",
+           "        if True:", "tests/test_resume.py::test_plain_progress_lines_where_stdout_is_not_a_terminal"),
+    mutant("pip-hint-wrong-extra", "a missing pybullet names the atari extra", "harness/environments.py",
+           'EXTRAS = {"pybullet": "stack",', 'EXTRAS = {"pybullet": "atari",',
+           "tests/test_cli.py::test_a_missing_extra_names_the_pip_command"),
+    mutant("best-not-in-checkpoint", "a checkpoint does not carry best.pt's weights: a resumed run keeps a best.pt "
+           "of rows it dropped", "harness/runfolder.py", '"best": monitor.best_weights,', '"best": None,', RESUME),
     # -- the GPU path and its check --------------------------------------------------------
-    mutant("missing-gpu-blamed-on-the-run", "man eval --device cuda without a GPU says the run does not fit", "cli.py",
+    mutant("missing-gpu-blamed-on-the-run", "man eval --device cuda without a GPU says the run does not fit",
+           "harness/runfolder.py",
            "        man.check_device(device)  # a device this machine lacks is not the run's fault",
            "        pass", "tests/test_cli.py::test_device_cuda_without_a_gpu_is_one_line_and_exit_2"),
     mutant("gpu-check-relative-to-zero", "gpu_check compares small values relative to themselves", "bench/gpu_check.py",
@@ -441,10 +465,11 @@ MUTANTS = [
     mutant("gpu-check-counts-numbers", "gpu_check counts Python numbers wrapped on the host as ops on the CPU",
            "bench/gpu_check.py", 'elif any(t.device.type == "cpu" and t.dim() > 0 for t in outputs):',
            'elif any(t.device.type == "cpu" for t in outputs):', "tests/test_bench.py"),
-    mutant("ray-no-retries", "a Ray task whose worker or node dies is not retried", "cli.py",
+    mutant("ray-no-retries", "a Ray task whose worker or node dies is not retried", "harness/cluster.py",
            "RAY_RETRIES = 3  # attempts", "RAY_RETRIES = 0  # attempts", "tests/test_ray.py"),
-    mutant("ray-retry-starts-afresh", "a retried Ray task starts its run from step 0, not from the checkpoint", "cli.py",
-           "    job = resumed(job)\n    folder = RunFolder(job.run_dir)", "    folder = RunFolder(job.run_dir)", "tests/test_ray.py"),
+    mutant("ray-retry-starts-afresh", "a retried Ray task starts its run from step 0, not from the checkpoint",
+           "harness/cluster.py", "    job = as_resumed(job)\n    folder = RunFolder(job.run_dir)",
+           "    folder = RunFolder(job.run_dir)", "tests/test_ray.py"),
     mutant("gpu-check-copy-direction", "gpu_check reads copy_(dst, src) as a copy from dst", "bench/gpu_check.py",
            "source = args[1] if func is torch.ops.aten.copy_.default else args[0]", "source = args[0]", "tests/test_bench.py"),
 ]
@@ -517,7 +542,8 @@ def check(m: Mutant, files, snapshot: Path, timeout) -> Outcome:
         if stale:
             return Outcome(m, "STALE", stale, time.time() - start)
         for args in ([*m.hint], []) if m.hint else ([],):
-            result, by = pytest_run(root, args, timeout)
+            # without test_mutate.py, which fails in every mutant's copy: the mutant's own text is gone
+            result, by = pytest_run(root, [*args, "--ignore=tests/test_mutate.py"], timeout)
             if result != "passed":
                 return Outcome(m, "caught" if result == "failed" else "DEFECT", by, time.time() - start)
         return Outcome(m, "MISSED", "the whole default test run passes", time.time() - start)

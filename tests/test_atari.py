@@ -340,9 +340,9 @@ def test_a_short_atari_run_through_the_cli_and_its_table_i_row(tmp_path):
 @needs_ale
 def test_evaluation_episodes_end_after_five_minutes_of_emulator_time():
     """Table I's protocol: 18,000 frames at most. Tennis never ends if the player never serves."""
-    import cli
+    from harness.environments import eval_env_kwargs, make_env
 
-    env = cli.make_env("man/Atari-v0", cli.eval_env_kwargs("atari", {"game": "Tennis"}))
+    env = make_env("man/Atari-v0", eval_env_kwargs("atari", {"game": "Tennis"}))
     env.reset(seed=0)
     for step in range(1, 5_000):
         _, _, terminated, truncated, info = env.step([0, 0])

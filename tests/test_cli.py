@@ -17,6 +17,9 @@ from typer.testing import CliRunner
 
 import cli
 import envs
+import harness.display
+import harness.machine
+import harness.runfolder
 import man
 
 runner = CliRunner()
@@ -37,7 +40,7 @@ def run_dir(tmp_path_factory):
 
 
 def test_train_writes_every_file_of_the_run_folder(run_dir):
-    assert sorted(p.name for p in run_dir.iterdir()) == sorted(cli.RUN_FILES)
+    assert sorted(p.name for p in run_dir.iterdir()) == sorted(harness.runfolder.RUN_FILES)
     config = json.loads((run_dir / "config.json").read_text())
     assert config["env_id"] == "man/Maze-v0" and config["env_kwargs"] == {"dims": 3, "size": 20, "max_steps": 40, "obs": "relative", "reward": "distance", "max_moving": None}
     assert config["hidden"] == [16] and config["steps"] == 300 and config["gamma"] == 0.5
@@ -97,7 +100,7 @@ def test_the_progress_bar_follows_the_steps_between_episodes(tmp_path):
     trainer = man.Trainer(envs.MazeEnv(2), man.Config(hidden=(8,)))
     progress = Progress()
     task = progress.add_task("run", total=1000)
-    monitor = cli.Monitor(tmp_path, trainer, progress, task)
+    monitor = harness.display.Monitor(tmp_path, trainer, progress, task)
     trainer.run(monitor, stop=lambda: trainer.step >= 7)  # mid-episode: no episode has ended
     assert not monitor.episodes
     monitor.__rich__()  # what the live display calls at each refresh
@@ -167,7 +170,11 @@ def test_module_colon_id_imports_the_module_from_the_current_folder(tmp_path):
     script = Path(sys.executable).with_name("man")  # the console script: no '' on its sys.path, unlike python -m
     if not script.is_file():
         pytest.skip("no man console script beside this python")
-    env = {key: value for key, value in os.environ.items() if key != "PYTHONPATH"}
+    # PYTHONPATH's absolute entries stay (the mutation check's copy of the checkout is one); an
+    # empty or relative one would put the current folder on the path, as the fix does
+    path = [entry for entry in os.environ.get("PYTHONPATH", "").split(os.pathsep) if os.path.isabs(entry)]
+    env = {**{key: value for key, value in os.environ.items() if key != "PYTHONPATH"},
+           **({"PYTHONPATH": os.pathsep.join(path)} if path else {})}
     for command in (["train", "mygame:mygame/Match-v0", "--out", "run", *SHORT], ["eval", "run", "--episodes", "1"]):
         done = subprocess.run([str(script), *command], cwd=tmp_path, env=env, capture_output=True, text=True)
         assert done.returncode == 0, done.stderr
@@ -179,13 +186,13 @@ def test_portable_kernels_restart_the_command_on_them_and_a_resume_keeps_them(tm
     script = Path(sys.executable).with_name("man")
     if not script.is_file():
         pytest.skip("no man console script beside this python")
-    plain = {key: value for key, value in os.environ.items() if key not in cli.PORTABLE_KERNELS}
+    plain = {key: value for key, value in os.environ.items() if key not in harness.machine.PORTABLE_KERNELS}
     short = ["train", "maze", "--dims", "3", *SHORT, "--steps", "400"]
     subprocess.run([str(script), *short, "--portable-kernels", "--steps", "300", "--out", str(tmp_path / "a")],
                    env=plain, check=True, capture_output=True)
     subprocess.run([str(script), "train", "--resume", str(tmp_path / "a"), "--steps", "400"], env=plain, check=True,
                    capture_output=True)
-    subprocess.run([str(script), *short, "--out", str(tmp_path / "b")], env={**plain, **cli.PORTABLE_KERNELS},
+    subprocess.run([str(script), *short, "--out", str(tmp_path / "b")], env={**plain, **harness.machine.PORTABLE_KERNELS},
                    check=True, capture_output=True)
     config = json.loads((tmp_path / "a" / "config.json").read_text())
     assert config["portable_kernels"] and config["machine"]["cpu_capability"] == "DEFAULT"
@@ -433,7 +440,7 @@ def test_plot_tables_keep_their_numbers_whole_at_80_columns_and_one_point_curves
     import matplotlib.figure
 
     out, _ = comparison
-    monkeypatch.setattr(cli.console, "width", 80)
+    monkeypatch.setattr(harness.display.console, "width", 80)
     lines = {}  # figure name -> every curve's (points, marker)
     save = matplotlib.figure.Figure.savefig
 
@@ -560,12 +567,12 @@ def test_the_atari_display_keeps_the_clipped_return_apart_and_shows_a_percentage
     import envs
 
     trainer = man.Trainer(envs.MazeEnv(2), man.Config(hidden=(8,)))
-    monitor = cli.Monitor(tmp_path, trainer, None, None, ("score", "normalized_score"), clipped=True)
+    monitor = harness.display.Monitor(tmp_path, trainer, None, None, ("score", "normalized_score"), clipped=True)
     monitor(man.Episode(30, 1, 3.0, 30, False, {"score": 12.0, "normalized_score": 0.25}))
     monitor(man.Evaluation(30, 12.0, 0.0, 1, {"mean_score": 12.0, "mean_normalized_score": 0.25}))
     line = monitor.stats()
     assert "clipped return 3.0" in line and "eval score 12.00, normalized score 25.0%" in line, line
     assert "eval return" not in line  # the evaluation's return is its score: one number, one name
     monitor.close()
-    rows = cli.evaluation_rows(monitor.evaluations[-1], 0.05)
+    rows = harness.display.evaluation_rows(monitor.evaluations[-1], 0.05)
     assert rows["mean normalized score"] == "25.0%"

@@ -15,14 +15,15 @@ def test_a_wheel_install_runs_man_tabular_from_outside_the_checkout(tmp_path):
     source.mkdir()
     for path in [ROOT / "pyproject.toml", ROOT / "README.md", *ROOT.glob("*.py")]:
         shutil.copy2(path, source / path.name)
-    shutil.copytree(ROOT / "tabular", source / "tabular", ignore=shutil.ignore_patterns("__pycache__"))
+    for package in ("tabular", "harness"):
+        shutil.copytree(ROOT / package, source / package, ignore=shutil.ignore_patterns("__pycache__"))
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
                     str(tmp_path / "wheel"), str(source)], check=True, capture_output=True)
     (wheel,) = (tmp_path / "wheel").glob("man_rl-*.whl")
     site = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(site), str(wheel)],
                    check=True, capture_output=True)
-    assert {"man.py", "envs.py", "cli.py"} <= {p.name for p in site.iterdir()}
+    assert {"man.py", "envs.py", "cli.py", "tabular", "harness"} <= {p.name for p in site.iterdir()}
     work = tmp_path / "elsewhere"
     work.mkdir()
     run = textwrap.dedent(f"""

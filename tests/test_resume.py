@@ -14,6 +14,10 @@ import torch
 from typer.testing import CliRunner
 
 import cli
+import envs
+import harness.runfolder
+import harness.train
+import man
 
 runner = CliRunner()
 RUN = ["--dims", "3", "--learning-starts", "100", "--hidden", "16", "--eval-every", "1000",
@@ -122,11 +126,11 @@ def test_a_crash_while_writing_keeps_the_previous_checkpoint(reference, tmp_path
             f.write(b"half a checkpoint")
         raise OSError("disk full")
 
-    monkeypatch.setattr(cli.torch, "save", dies_half_way)
-    trainer = cli.man.Trainer(cli.envs.MazeEnv(3), cli.man.Config(steps=10, hidden=(16,)))
+    monkeypatch.setattr(harness.runfolder.torch, "save", dies_half_way)
+    trainer = man.Trainer(envs.MazeEnv(3), man.Config(steps=10, hidden=(16,)))
     with pytest.raises(OSError):
-        cli.save_checkpoint(out, trainer, types.SimpleNamespace(metric_rows=[], eval_rows=[], best_weights=None,
-                                                                wall_s=lambda: 0.0))
+        harness.runfolder.save_checkpoint(out, trainer, types.SimpleNamespace(metric_rows=[], eval_rows=[], best_weights=None,
+                                                                              wall_s=lambda: 0.0))
     assert (out / "checkpoint.pt").read_bytes() == good
 
 
@@ -174,7 +178,7 @@ def test_a_reader_of_stdout_that_goes_away_costs_no_file(tmp_path):
     process.stdout.close()
     process.communicate(timeout=120)
     assert process.returncode == 0
-    assert sorted(p.name for p in out.iterdir()) == sorted(cli.RUN_FILES)
+    assert sorted(p.name for p in out.iterdir()) == sorted(harness.runfolder.RUN_FILES)
 
 
 BAD_RESUME = ["missing folder", "no checkpoint", "truncated", "corrupt", "other format", "other env", "config not json"]
@@ -208,6 +212,9 @@ def test_bad_resume_is_one_line_exit_2_and_touches_nothing(problem, reference, t
     assert result.exit_code == 2, result.output
     if problem == "config not json":
         assert "config.json cannot be read, it is damaged" in result.stderr  # the damaged file, named
+    if problem == "other format":  # refused before the trainer is built, saying why
+        assert f"checkpoint format 99, this man reads format {man.CHECKPOINT_FORMAT}: another version of man wrote it" \
+            in result.stderr, result.stderr
     assert "Traceback" not in result.output and len(result.stderr.strip().splitlines()) == 1, result.stderr
     assert ({p.name: p.read_bytes() for p in out.iterdir()} if out.exists() else None) == before
 
@@ -224,17 +231,18 @@ def test_ctrl_c_while_starting_is_one_line_and_writes_nothing(tmp_path):
 
 
 def test_ctrl_c_while_making_the_envs_is_one_line_and_writes_nothing(tmp_path, monkeypatch):
-    make_env = cli.make_env
+    make_env = harness.train.make_env
 
     def slow_make_env(*args):  # Ctrl-C comes while the envs are made (an Atari emulator takes a second)
         os.kill(os.getpid(), signal.SIGINT)
         return make_env(*args)
 
-    monkeypatch.setattr(cli, "make_env", slow_make_env)
+    monkeypatch.setattr(harness.train, "make_env", slow_make_env)
+    handler = signal.getsignal(signal.SIGINT)
     result = man_("train", "maze", "--steps", 100, "--out", tmp_path / "run")
     assert result.exit_code == 130 and "interrupted before training started; nothing was written" in result.stderr
     assert not (tmp_path / "run").exists()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # Ctrl-C is Python's own again
+    assert signal.getsignal(signal.SIGINT) is handler  # Ctrl-C is the test's own again
 
 
 def test_plain_progress_lines_where_stdout_is_not_a_terminal(tmp_path):
