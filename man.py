@@ -27,7 +27,7 @@ reading's targets with and without masks, the loss and one update.
 
 Equations are numbered as the paper prints them, with the label of its LaTeX source beside
 them: Eq. (6) ``q_update_final``, Eq. (7) ``update_final``, Eq. (8) the loss of Section IV-B.
-No printing, no files, no argument parsing: ``cli.py`` owns those.
+No printing, no files, no argument parsing: ``cli.py`` and ``harness/`` own those.
 """
 
 from __future__ import annotations

@@ -1,0 +1,141 @@
+"""The locomotion table (REPRODUCTION.md, *Beyond the paper: continuous control*): our runs'
+evaluation return at 100k, 300k and 500k steps, mean ± std over seeds, beside the published
+curves, their wall time and steps/s, and a figure per env of our curves over theirs.
+
+    python bench/locomotion_table.py runs/loco-cheetah runs/loco-hopper --out docs/reproduction/locomotion
+
+Each argument is a 'man compare' folder; its finished runs are grouped by env and agent. The
+published rows are ``docs/reproduction/locomotion/published.csv`` (their source is named in
+``published.md`` beside it): mean and sample std over 9 seeds, evaluated as ours are (5,000
+steps at ε 0.001 after every 10k training steps). A step that a group's runs have not all
+reached is left out of its row: a mean over fewer seeds than the others would not be comparable.
+The wall times and steps/s are each run's own (``summary.json``), one per seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import statistics
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+PUBLISHED = ROOT / "docs" / "reproduction" / "locomotion" / "published.csv"
+AT = (100_000, 300_000, 500_000)
+THEIRS = {"dqn": "DQN", "bdqn": "BDQN", "hgqn-r1-sum": "HGQN (rank 1)"}  # the published rows shown
+OURS = {"man": "MAN", "branch": "branch", "dqn": "DQN", "ddqn": "DDQN"}
+
+
+def mean_std(values: list[float]) -> tuple[float, float]:
+    return statistics.mean(values), statistics.stdev(values) if len(values) > 1 else 0.0
+
+
+def our_runs(folders: list[Path]) -> dict[tuple[str, str], list[dict]]:
+    """(env, agent) -> each run's evaluations ({step: return}), steps, wall time and steps/s."""
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for folder in folders:
+        for config_path in sorted(folder.glob("*/config.json")):
+            run = config_path.parent
+            config = json.loads(config_path.read_text())
+            with open(run / "eval.csv") as f:
+                returns = {int(row["step"]): float(row["mean_return"]) for row in csv.DictReader(f)}
+            if not (run / "summary.json").is_file():
+                print(f"{run.name}: not finished, left out")
+                continue
+            summary = json.loads((run / "summary.json").read_text())
+            groups.setdefault((config["env_kwargs"].get("env", config["env"]), config["agent"]), []).append(
+                {"name": run.name, "returns": returns, "steps": summary["steps"], "wall_s": summary["wall_s"],
+                 "steps_per_s": summary["steps"] / summary["wall_s"]})
+    return groups
+
+
+def published() -> dict[tuple[str, str], dict[int, tuple[float, float]]]:
+    """(env, agent) -> {train_steps: (mean, std)} of the published curves."""
+    curves: dict[tuple[str, str], dict[int, tuple[float, float]]] = {}
+    with open(PUBLISHED) as f:
+        for row in csv.DictReader(f):
+            curves.setdefault((row["env"] + "-v0", row["agent"]), {})[int(row["train_steps"])] = (
+                float(row["mean_eval_return"]), float(row["std_eval_return"]))
+    return curves
+
+
+def curve(runs: list[dict]) -> dict[int, tuple[float, float]]:
+    """{step: (mean, std)} over the runs, at the steps that every run has reached."""
+    steps = set.intersection(*(set(run["returns"]) for run in runs))
+    return {step: mean_std([run["returns"][step] for run in runs]) for step in sorted(steps)}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("folders", nargs="+", type=Path, help="'man compare' folders")
+    parser.add_argument("--out", type=Path, help="write table.csv and ENV.png here")
+    args = parser.parse_args(argv)
+    ours, theirs = our_runs(args.folders), published()
+    rows = []
+    order = list(OURS)
+    for env in sorted({env for env, _ in ours}):
+        for agent in sorted((a for e, a in ours if e == env), key=lambda a: order.index(a) if a in order else len(order)):
+            runs = ours[env, agent]
+            points = curve(runs)
+            rows.append({"env": env, "source": "ours", "agent": OURS.get(agent, agent), "seeds": len(runs),
+                         **{f"{n // 1000}k": f"{points[n][0]:.0f} ± {points[n][1]:.0f}" if n in points else "" for n in AT},
+                         "wall_s": " / ".join(f"{run['wall_s']:.0f}" for run in runs),
+                         "steps_per_s": " / ".join(f"{run['steps_per_s']:.0f}" for run in runs)})
+        for key, label in THEIRS.items():
+            if (env, key) in theirs:
+                rows.append({"env": env, "source": "published", "agent": label, "seeds": 9,
+                             **{f"{n // 1000}k": "{:.0f} ± {:.0f}".format(*theirs[env, key][n]) for n in AT},
+                             "wall_s": "", "steps_per_s": ""})
+    columns = ["env", "source", "agent", "seeds", *(f"{n // 1000}k" for n in AT), "wall_s", "steps_per_s"]
+    widths = {c: max(len(c), *(len(str(r[c])) for r in rows)) for c in columns}
+    print("  ".join(c.ljust(widths[c]) for c in columns))
+    for row in rows:
+        print("  ".join(str(row[c]).ljust(widths[c]) for c in columns))
+    if args.out is None:
+        return 0
+    args.out.mkdir(parents=True, exist_ok=True)
+    with open(args.out / "table.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(rows)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for env in sorted({env for env, _ in ours}):
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        for key, label in THEIRS.items():
+            if (env, key) not in theirs:
+                continue
+            points = sorted(theirs[env, key].items())
+            x = [s for s, _ in points]
+            m = [v[0] for _, v in points]
+            s = [v[1] for _, v in points]
+            line, = ax.plot(x, m, linestyle="--", linewidth=1, label=f"published {label} (9 seeds)")
+            ax.fill_between(x, [a - b for a, b in zip(m, s)], [a + b for a, b in zip(m, s)], color=line.get_color(), alpha=0.08)
+        for (e, agent), runs in sorted(ours.items()):
+            if e != env:
+                continue
+            points = sorted(curve(runs).items())
+            x = [s for s, _ in points]
+            m = [v[0] for _, v in points]
+            s = [v[1] for _, v in points]
+            line, = ax.plot(x, m, linewidth=2, label=f"ours {OURS.get(agent, agent)} ({len(runs)} seeds)")
+            ax.fill_between(x, [a - b for a, b in zip(m, s)], [a + b for a, b in zip(m, s)], color=line.get_color(), alpha=0.2)
+        reached = max(max(run["returns"], default=0) for (e, _), runs in ours.items() if e == env for run in runs)
+        ax.set_xlim(0, max(reached, 100_000) * 1.05)
+        ax.set_xlabel("training steps")
+        ax.set_ylabel("evaluation return (5,000 steps, ε 0.001)")
+        ax.set_title(f"{env}, --bins 5: mean ± std over seeds")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(args.out / f"{env.replace('BulletEnv-v0', '')}.png", dpi=120)
+        plt.close(fig)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
