@@ -133,6 +133,7 @@ def main(argv=None) -> int:
         done = subprocess.run([*cli, *command], env=env, capture_output=True, text=True, cwd=out)
         shown = re.sub(TIMES_SHOWN, "T", done.stdout.replace(str(out), "OUT"))
         shown = re.sub(r" +(\d+|T) │$", " T │", shown, flags=re.M)  # the comparison table's last column: wall s per run
+        shown = re.sub(r" {2,}", " ", re.sub(r"[─━]+", "─", shown))  # a masked time leaves its table's widths
         lines = shown.splitlines()
         done_lines = sorted(line for line in lines if line.startswith(("✓", "✗")))  # in the order the runs ended
         shown = "\n".join([line for line in lines if not line.startswith(("✓", "✗"))] + done_lines)
