@@ -12,6 +12,7 @@ from __future__ import annotations
 import ast
 import dataclasses
 import enum
+import functools
 import inspect
 import re
 import textwrap
@@ -84,6 +85,7 @@ OPTIONS = {
 }
 
 
+@functools.cache  # read once a process: every option's help asks, and each man command makes them all
 def field_docs(cls=man.Config) -> dict[str, str]:
     """The docstring under each field of a dataclass (read from its source), by field name."""
     body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
