@@ -16,36 +16,34 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
-import statistics
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from harness.figures import mean_std  # noqa: E402
+from harness.runfolder import RunFolder  # noqa: E402
+
 PUBLISHED = ROOT / "docs" / "reproduction" / "locomotion" / "published.csv"
 AT = (100_000, 300_000, 500_000)
 THEIRS = {"dqn": "DQN", "bdqn": "BDQN", "hgqn-r1-sum": "HGQN (rank 1)"}  # the published rows shown
 OURS = {"man": "MAN", "branch": "branch", "dqn": "DQN", "ddqn": "DDQN"}
 
 
-def mean_std(values: list[float]) -> tuple[float, float]:
-    return statistics.mean(values), statistics.stdev(values) if len(values) > 1 else 0.0
-
-
 def our_runs(folders: list[Path]) -> dict[tuple[str, str], list[dict]]:
-    """(env, agent) -> each run's evaluations ({step: return}), steps, wall time and steps/s."""
+    """(env, agent) -> each finished run's evaluations ({step: return}), steps, wall time and steps/s."""
     groups: dict[tuple[str, str], list[dict]] = {}
     for folder in folders:
         for config_path in sorted(folder.glob("*/config.json")):
-            run = config_path.parent
-            config = json.loads(config_path.read_text())
-            with open(run / "eval.csv") as f:
-                returns = {int(row["step"]): float(row["mean_return"]) for row in csv.DictReader(f)}
-            if not (run / "summary.json").is_file():
-                print(f"{run.name}: not finished, left out")
+            run = RunFolder(config_path.parent)
+            if not run.finished():
+                print(f"{run.path.name}: not finished, left out")
                 continue
-            summary = json.loads((run / "summary.json").read_text())
+            config, summary = run.record(), run.read_summary()
+            returns = {int(row["step"]): row["mean_return"] for row in run.read_evals()}
             groups.setdefault((config["env_kwargs"].get("env", config["env"]), config["agent"]), []).append(
-                {"name": run.name, "returns": returns, "steps": summary["steps"], "wall_s": summary["wall_s"],
+                {"name": run.path.name, "returns": returns, "steps": summary["steps"], "wall_s": summary["wall_s"],
                  "steps_per_s": summary["steps"] / summary["wall_s"]})
     return groups
 
@@ -64,6 +62,15 @@ def curve(runs: list[dict]) -> dict[int, tuple[float, float]]:
     """{step: (mean, std)} over the runs, at the steps that every run has reached."""
     steps = set.intersection(*(set(run["returns"]) for run in runs))
     return {step: mean_std([run["returns"][step] for run in runs]) for step in sorted(steps)}
+
+
+def band(ax, points: dict[int, tuple[float, float]], label: str, alpha: float, **line):
+    """A curve of {step: (mean, std)}, its mean as a line and mean ± std as a band of its colour."""
+    x = sorted(points)
+    mean, std = [points[n][0] for n in x], [points[n][1] for n in x]
+    drawn, = ax.plot(x, mean, label=label, **line)
+    ax.fill_between(x, [m - s for m, s in zip(mean, std)], [m + s for m, s in zip(mean, std)],
+                    color=drawn.get_color(), alpha=alpha)
 
 
 def main(argv=None) -> int:
@@ -107,23 +114,11 @@ def main(argv=None) -> int:
     for env in sorted({env for env, _ in ours}):
         fig, ax = plt.subplots(figsize=(7, 4.5))
         for key, label in THEIRS.items():
-            if (env, key) not in theirs:
-                continue
-            points = sorted(theirs[env, key].items())
-            x = [s for s, _ in points]
-            m = [v[0] for _, v in points]
-            s = [v[1] for _, v in points]
-            line, = ax.plot(x, m, linestyle="--", linewidth=1, label=f"published {label} (9 seeds)")
-            ax.fill_between(x, [a - b for a, b in zip(m, s)], [a + b for a, b in zip(m, s)], color=line.get_color(), alpha=0.08)
+            if (env, key) in theirs:
+                band(ax, theirs[env, key], f"published {label} (9 seeds)", linestyle="--", linewidth=1, alpha=0.08)
         for (e, agent), runs in sorted(ours.items()):
-            if e != env:
-                continue
-            points = sorted(curve(runs).items())
-            x = [s for s, _ in points]
-            m = [v[0] for _, v in points]
-            s = [v[1] for _, v in points]
-            line, = ax.plot(x, m, linewidth=2, label=f"ours {OURS.get(agent, agent)} ({len(runs)} seeds)")
-            ax.fill_between(x, [a - b for a, b in zip(m, s)], [a + b for a, b in zip(m, s)], color=line.get_color(), alpha=0.2)
+            if e == env:
+                band(ax, curve(runs), f"ours {OURS.get(agent, agent)} ({len(runs)} seeds)", linewidth=2, alpha=0.2)
         reached = max(max(run["returns"], default=0) for (e, _), runs in ours.items() if e == env for run in runs)
         ax.set_xlim(0, max(reached, 100_000) * 1.05)
         ax.set_xlabel("training steps")
