@@ -610,18 +610,19 @@ class Agent:
         net, B = self.q_online, s.shape[0]
         phi = None  # (n, B, F), computed at the first greedy choice: a CNN costs milliseconds
         u = torch.zeros((B, net.width), device=s.device)  # φ^k(s), then the codes of a^1..a^{k-1}
-        a = torch.zeros((B, self.n), dtype=torch.long, device=s.device)
-        rows = torch.arange(B, device=s.device)
+        a = []
         for k in range(self.n):
             a_k = None if explored is None else explored(k)
             if a_k is None:  # greedy
                 phi = net.encode(s) if phi is None else phi
                 u[:, : net.features] = phi[k]
                 a_k = masked(net.level(k, u), None if valid is None else valid[k]).argmax(dim=-1)  # (B,)
-            a[:, k] = a_k
+            else:  # a random a^k
+                a_k = torch.full((B,), a_k, dtype=torch.long, device=s.device)
+            a.append(a_k)
             if k < self.n - 1 and net.enriched:
-                u[rows, net.offsets[k] + a[:, k]] = 1.0  # u^{k+1} = (u^k, a^k)
-        return a
+                u.scatter_(1, (net.offsets[k] + a_k)[:, None], 1.0)  # u^{k+1} = (u^k, a^k)
+        return torch.stack(a, dim=1)
 
     def greedy(self, s, valid=None):
         """The greedy chain of the online nets, ``A^k = argmax Q^k((s, A^{1:k-1}); θ^k)``
@@ -1047,6 +1048,12 @@ class QNetworks(nn.Module):
         self.register_buffer("code_mask", code_mask)
         self.register_buffer("valid", valid)
 
+    def layers(self):
+        """The (weight, bias) of each layer. Read from the ParameterLists' own dicts: indexing
+        or iterating a ParameterList costs some microseconds a layer, as much as the layer's
+        matmul in a batch-1 head, and acting evaluates one head after another."""
+        return list(zip(self.weights._parameters.values(), self.biases._parameters.values()))
+
     def encode(self, s):
         """``φ^k(s)`` for every k: (B, *obs_shape) -> (n, B, F). A view, not n copies, where the
         torso is shared or the identity."""
@@ -1067,19 +1074,19 @@ class QNetworks(nn.Module):
 
     def forward(self, u):
         """``Q^k(u^k, ·)`` for every k at once: (n, B, width) -> (n, B, max K), -inf past K^k."""
-        h = u
-        for layer, (weight, bias) in enumerate(zip(self.weights, self.biases)):
+        h, layers = u, self.layers()
+        for layer, (weight, bias) in enumerate(layers):
             h = torch.baddbmm(bias, h, weight)  # (n, B, out): n matmuls in one call
-            if layer < len(self.weights) - 1:
+            if layer < len(layers) - 1:
                 h = torch.relu(h)
         return h.masked_fill(~self.valid[:, None, :], -math.inf)
 
     def level(self, k, u_k):
         """``Q^{k+1}(u^{k+1}, ·)`` of one head: (B, width) -> (B, K^{k+1})."""
-        h = u_k
-        for layer, (weight, bias) in enumerate(zip(self.weights, self.biases)):
+        h, layers = u_k, self.layers()
+        for layer, (weight, bias) in enumerate(layers):
             h = torch.addmm(bias[k], h, weight[k])  # (B, out)
-            if layer < len(self.weights) - 1:
+            if layer < len(layers) - 1:
                 h = torch.relu(h)
         return h[:, : self.nvec[k]]
 

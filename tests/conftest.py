@@ -1,5 +1,7 @@
 import signal
 
+import pytest
+
 import torch
 
 # These nets are small: one thread is the fastest on a 2-core CPU (see README, "Speed").
@@ -11,3 +13,12 @@ torch.set_num_threads(1)
 # stopped it). Ctrl-C is Python's own here, as in a terminal.
 if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+@pytest.fixture(autouse=True)
+def denormals_kept():
+    """``man train`` flushes denormal floats to zero for the rest of its process; here each test
+    starts without, whatever ran before it in this worker."""
+    torch.set_flush_denormal(False)
+    yield
+    torch.set_flush_denormal(False)

@@ -129,14 +129,14 @@ MUTANTS = [
            "y = self.targets(s, a, r, s_next, torch.zeros_like(terminated), mask, mask_next)", DEEP, LEARNING),
     # -- the enriched state ---------------------------------------------------------------
     mutant("codes-dropped-acting", "acting (one observation) never writes a^k into u^{k+1}", "man.py",
-           "            if k < self.n - 1 and net.enriched:\n                u[rows, net.offsets[k] + a[:, k]] = 1.0",
-           "            if k < self.n - 1 and net.enriched and B > 1:\n                u[rows, net.offsets[k] + a[:, k]] = 1.0", DEEP),
+           "            if k < self.n - 1 and net.enriched:\n                u.scatter_(1, (net.offsets[k] + a_k)[:, None], 1.0)",
+           "            if k < self.n - 1 and net.enriched and B > 1:\n                u.scatter_(1, (net.offsets[k] + a_k)[:, None], 1.0)", DEEP),
     mutant("codes-raw-acting", "the chain (acting and the greedy chain) feeds a^k as a raw integer, not one-hot", "man.py",
-           "u[rows, net.offsets[k] + a[:, k]] = 1.0  # u^{k+1} = (u^k, a^k)",
-           "u[rows, net.offsets[k]] = a[:, k].float()  # u^{k+1} = (u^k, a^k)", DEEP),
+           "u.scatter_(1, (net.offsets[k] + a_k)[:, None], 1.0)  # u^{k+1} = (u^k, a^k)",
+           "u[:, net.offsets[k]] = a_k.float()  # u^{k+1} = (u^k, a^k)", DEEP),
     mutant("codes-dropped-greedy", "the greedy chain of a batch never writes A^k into u^{k+1}", "man.py",
-           "            if k < self.n - 1 and net.enriched:\n                u[rows, net.offsets[k] + a[:, k]] = 1.0",
-           "            if k < self.n - 1 and net.enriched and B == 1:\n                u[rows, net.offsets[k] + a[:, k]] = 1.0", DEEP),
+           "            if k < self.n - 1 and net.enriched:\n                u.scatter_(1, (net.offsets[k] + a_k)[:, None], 1.0)",
+           "            if k < self.n - 1 and net.enriched and B == 1:\n                u.scatter_(1, (net.offsets[k] + a_k)[:, None], 1.0)", DEEP),
     mutant("codes-dropped-training", "the enriched state of training has no codes", "man.py",
            "        codes.scatter_(1, a[:, :-1] + self.code_offsets, 1.0)  # (B, codes): a^{1:n-1}",
            "        pass", DEEP),
@@ -379,9 +379,9 @@ MUTANTS = [
            "y = float(reward) + self.gamma * (1 - float(terminated)) * self.q(next_state).max()",
            "y = float(reward) + 1.0 * (1 - float(terminated)) * self.q(next_state).max()", LEARNING),
     mutant("codes-dropped-for-random-sub-actions", "a sub-action drawn at random never enters the later levels' u^k",
-           "man.py", "            a[:, k] = a_k\n            if k < self.n - 1 and net.enriched:",
-           "            drawn = not torch.is_tensor(a_k)\n            a[:, k] = a_k\n"
-           "            if k < self.n - 1 and net.enriched and not drawn:", REFERENCE),
+           "man.py", "dtype=torch.long, device=s.device)\n            a.append(a_k)\n",
+           "dtype=torch.long, device=s.device)\n                a.append(a_k)\n                continue\n"
+           "            a.append(a_k)\n", REFERENCE),
     mutant("reference-uses-the-engineering", "the reference block calls masked(), which only the engineering part has",
            "man.py", "    return double_q(masked_values(q_online(k, s, prefix), valid_k), q_target(k, s, prefix))",
            "    return double_q(masked(q_online(k, s, prefix), valid_k), q_target(k, s, prefix))", REFERENCE),
@@ -433,6 +433,8 @@ MUTANTS = [
            "        os.execve(sys.executable, sys.orig_argv, {**os.environ, **PORTABLE_KERNELS})", "        pass",
            "tests/test_cli.py::test_portable_kernels_restart_the_command_on_them_and_a_resume_keeps_them"),
     # -- the CLI's own promises -----------------------------------------------------------
+    mutant("denormals-kept", "man train computes with denormal floats (slow on x86 late in a run)",
+           "harness/train.py", "    torch.set_flush_denormal(True)\n", "", "tests/test_cli.py"),
     mutant("resume-keeps-replayed-rows", "a resumed run appends to metrics.csv: the rows after its checkpoint stay, "
            "and come again", "harness/display.py",
            '        self.metrics_file = open(self.folder.metrics, "w", newline="")',

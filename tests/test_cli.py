@@ -62,6 +62,13 @@ def test_train_writes_every_file_of_the_run_folder(run_dir):
     assert set(state) == {"online", "target"}
 
 
+def test_train_computes_denormal_floats_as_zero(tmp_path):
+    tiny = lambda: (torch.tensor([1e-30]) * 1e-10).item()  # 1e-40: below float32's normal range
+    assert tiny() > 0  # this process kept denormals (conftest)
+    assert man_("train", "maze", "--dims", 2, "--out", tmp_path / "run", *SHORT).exit_code == 0
+    assert tiny() == 0.0  # flushed: Adam's denormal moments cost x86 CPUs many times more
+
+
 def test_eval_plays_on_one_torch_thread(run_dir):
     torch.set_num_threads(2)  # 100 maze episodes took 64-89 s on the default threads, 4-7 s on one
     assert man_("eval", run_dir, "--episodes", 1).exit_code == 0
