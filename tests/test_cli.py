@@ -63,6 +63,8 @@ def test_train_writes_every_file_of_the_run_folder(run_dir):
 
 
 def test_train_computes_denormal_floats_as_zero(tmp_path):
+    if not torch.set_flush_denormal(False):
+        pytest.skip("torch cannot flush denormals on this CPU")
     tiny = lambda: (torch.tensor([1e-30]) * 1e-10).item()  # 1e-40: below float32's normal range
     assert tiny() > 0  # this process kept denormals (conftest)
     assert man_("train", "maze", "--dims", 2, "--out", tmp_path / "run", *SHORT).exit_code == 0
