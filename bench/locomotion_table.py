@@ -29,6 +29,7 @@ PUBLISHED = ROOT / "docs" / "reproduction" / "locomotion" / "published.csv"
 AT = (100_000, 300_000, 500_000)
 THEIRS = {"dqn": "DQN", "bdqn": "BDQN", "hgqn-r1-sum": "HGQN (rank 1)"}  # the published rows shown
 OURS = {"man": "MAN", "branch": "branch", "dqn": "DQN", "ddqn": "DDQN"}
+COLOURS = {"man": "tab:red", "branch": "tab:purple", "dqn": "tab:brown", "ddqn": "tab:pink"}  # the same in every figure
 
 
 def our_runs(folders: list[Path]) -> dict[tuple[str, str], list[dict]]:
@@ -118,7 +119,8 @@ def main(argv=None) -> int:
                 band(ax, theirs[env, key], f"published {label} (9 seeds)", linestyle="--", linewidth=1, alpha=0.08)
         for (e, agent), runs in sorted(ours.items()):
             if e == env:
-                band(ax, curve(runs), f"ours {OURS.get(agent, agent)} ({len(runs)} seeds)", linewidth=2, alpha=0.2)
+                band(ax, curve(runs), f"ours {OURS.get(agent, agent)} ({len(runs)} seed{'s' if len(runs) > 1 else ''})", linewidth=2,
+                     alpha=0.2, color=COLOURS.get(agent))
         reached = max(max(run["returns"], default=0) for (e, _), runs in ours.items() if e == env for run in runs)
         ax.set_xlim(0, max(reached, 100_000) * 1.05)
         ax.set_xlabel("training steps")
