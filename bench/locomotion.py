@@ -12,7 +12,7 @@ each kind on its own, one thread, in this process, denormal floats flushed to ze
 290k training steps and 30 evaluations. Training is timed twice, at ε 1 (where the decay
 starts: almost every sub-action random, so almost no forward pass to act) and at ε 0.05 (the
 last 240k steps: almost every sub-action greedy); the 50k steps of the decay cost their mean,
-the cost of a step being linear in ε. The issue's bound for HalfCheetah is 25 minutes alone
+the cost of a step being linear in ε. The project's bound for HalfCheetah is 25 minutes alone
 on a 2-core machine (200 steps/s over the whole run). The machine's load counts: run it
 alone for a figure to quote.
 
@@ -45,10 +45,10 @@ def trainer(env_id: str, config: man.Config, bins: int = 5) -> man.Trainer:
     return man.Trainer(envs.make_discretized(env_id, bins), config, envs.make_discretized(env_id, bins))
 
 
-def timed(trainer: man.Trainer, steps: int) -> float:
+def timed(run: man.Trainer, steps: int) -> float:
     """Steps per second of the next ``steps`` steps."""
-    stop_at, start = trainer.step + steps, time.perf_counter()
-    trainer.run(stop=lambda: trainer.step >= stop_at)
+    stop_at, start = run.step + steps, time.perf_counter()
+    run.run(stop=lambda: run.step >= stop_at)
     return steps / (time.perf_counter() - start)
 
 
