@@ -2,7 +2,7 @@
 
     python bench/locomotion.py                         # MAN on HalfCheetah, 5 bins
     python bench/locomotion.py --agents man,branch,dqn --envs HalfCheetahBulletEnv-v0,HopperBulletEnv-v0
-    python bench/locomotion.py --checkpoint RUN/checkpoint.pt   # late training, denormals flushed or not
+    python bench/locomotion.py --run RUN               # late training, denormals flushed or not
 
 A run of ``man train ENV --bins 5`` (``man.Config.locomotion()``) has three kinds of steps: the
 burn-in (random actions, no update), training steps (an action and an update each) and the
@@ -18,7 +18,7 @@ alone for a figure to quote.
 
 A fresh agent has no denormal numbers; late in a run Adam's moments hold some (2-3 % of the
 entries of a 300k HalfCheetah run's), and x86 CPUs compute with them many times slower.
-``--checkpoint`` times training from a run's checkpoint, in chunks of 400 steps that each
+``--run`` times training from a run folder's checkpoint, in chunks of 400 steps that each
 start from the checkpoint, flushing denormals and not in turn, and prints both rates and
 their ratio per pair of chunks.
 """
@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import statistics
 import sys
 import time
@@ -39,6 +38,7 @@ import torch  # noqa: E402
 
 import envs  # noqa: E402
 import man  # noqa: E402
+from harness.runfolder import RunFolder  # noqa: E402
 
 
 def trainer(env_id: str, config: man.Config, bins: int = 5) -> man.Trainer:
@@ -74,10 +74,9 @@ def rates(env_id: str, agent: str, steps: int) -> dict:
             "evaluation": eval_rate, "run_s": total, "episodes": evaluation.episodes}
 
 
-def from_checkpoint(path: str, rounds: int) -> None:
+def from_checkpoint(run_dir: Path, rounds: int) -> None:
     """Training steps/s from a run's checkpoint, denormals flushed and not, in turn."""
-    state = torch.load(path, weights_only=False, map_location="cpu")
-    record = json.loads((Path(path).parent / "config.json").read_text())
+    record, state = RunFolder(run_dir).read_checkpoint()
     env_kwargs, env_id = record["env_kwargs"], record["env_kwargs"]["env"]  # the env discretised
     config = man.Config.locomotion(agent=record["agent"], steps=state["step"] + 10**6, eval_every=0, eval_steps=0,
                                    eval_episodes=1)
@@ -102,13 +101,13 @@ def main(argv=None) -> int:
     parser.add_argument("--envs", default="HalfCheetahBulletEnv-v0")
     parser.add_argument("--agents", default="man")
     parser.add_argument("--steps", type=int, default=3_000, help="training steps timed at each ε (after a 2k burn-in)")
-    parser.add_argument("--checkpoint", help="time training from this run's checkpoint.pt instead")
-    parser.add_argument("--rounds", type=int, default=8, help="pairs of chunks timed from --checkpoint")
+    parser.add_argument("--run", type=Path, help="time training from this run folder's checkpoint.pt instead")
+    parser.add_argument("--rounds", type=int, default=8, help="pairs of chunks timed from --run")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)  # as man train has it
-    if args.checkpoint:
-        from_checkpoint(args.checkpoint, args.rounds)
+    if args.run:
+        from_checkpoint(args.run, args.rounds)
         return 0
     print(f"{'env':26} {'agent':7} {'burn-in':>9} {'training ε 1':>13} {'ε 0.05':>9} {'evaluation':>11}  "
           "a 300k run, 30 evaluations")
