@@ -7,6 +7,7 @@ Imports, of the harness, errors, environments and settings; of the project, man.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import os
@@ -14,6 +15,11 @@ import shutil
 import time
 from pathlib import Path
 from typing import NamedTuple
+
+try:
+    import fcntl
+except ImportError:  # Windows: no flock; a second 'man train' on a folder is not refused there
+    fcntl = None
 
 import gymnasium as gym
 import torch
@@ -40,9 +46,11 @@ class RunFolder:
         self.stop = self.path / "stop"  # man compare --ray: the driver's Ctrl-C, for the run's task
 
     @classmethod
-    def make_new(cls, out: Path | None, env_name: str, agent: str, force: bool) -> "RunFolder":
-        """The folder of a new run: ``out``, or ``runs/ENV-AGENT-TIME``; made, and emptied of any
-        earlier run's files (an existing run is refused unless ``force``)."""
+    def make_new(cls, out: Path | None, env_name: str, agent: str, force: bool,
+                 holding: contextlib.ExitStack) -> "RunFolder":
+        """The folder of a new run: ``out``, or ``runs/ENV-AGENT-TIME``; made, held (:meth:`held`)
+        until ``holding`` closes, and then emptied of any earlier run's files (an existing run is
+        refused unless ``force``)."""
         if out is None:
             stamp = time.strftime("%Y%m%d-%H%M%S")
             label = env_name.replace("/", "_").replace(":", "_")
@@ -60,8 +68,30 @@ class RunFolder:
         except OSError as error:
             fail(f"--out {out}: cannot make the run folder ({error.strerror})")
         folder = cls(out)
+        holding.enter_context(folder.held())  # --force on a run still going: refused, its files kept
         folder.clear()  # --force: nothing of the old run may survive beside the new one
         return folder
+
+    @contextlib.contextmanager
+    def held(self):
+        """The folder held by this 'man train' until the block ends: another 'man train' on it
+        (a --resume or --force, or 'man compare' run again while its first runs still go) is
+        refused, where it would write the same checkpoint.pt.tmp beside this one and rename a
+        mix of the two, a damaged checkpoint. An advisory lock (flock) of the folder, which
+        ends with its holder, however that ends: no lock file is left behind."""
+        fd = os.open(self.path, os.O_RDONLY)
+        try:
+            try:
+                if fcntl is not None:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                fail(f"{self.path} is in use: another 'man train' is training it; wait for it to end, "
+                     "or stop it (Ctrl-C or kill: it keeps a checkpoint) and then --resume it")
+            except OSError:
+                pass  # a filesystem without locks: not refused
+            yield self
+        finally:
+            os.close(fd)
 
     def weights(self, policy: str) -> Path:
         """The weights file of ``policy``: 'final' (model.pt) or 'best' (best.pt)."""

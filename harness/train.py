@@ -228,15 +228,19 @@ def run(params: dict, given: set[str], interrupted: list[int]):
     that have come (:func:`stop_signals`)."""
     # click's values (ctx.params): the paths as text
     resume, out = (None if params[name] is None else Path(params[name]) for name in ("resume", "out"))
-    plan = resumed_plan(resume, params, given) if resume is not None else new_plan(params, given)
-    if plan is None:  # a finished run with nothing to continue: left as it is
-        return
-    trainer, train_env = make_trainer(plan, resume)
-    if interrupted:  # in the seconds of making the envs and the agent: nothing is written yet
-        typer.echo("man train: interrupted before training started; nothing was written", err=True)
-        raise typer.Exit(128 + interrupted[0])
-    run_dir = resume if resume is not None else RunFolder.make_new(out, plan.env, trainer.config.agent,
-                                                                   params["force"]).path
-    write_config(run_dir, plan, trainer.config)
-    final, monitor, part_s = run_live(run_dir, plan, trainer, train_env, params["quiet"], params["log_every"], interrupted)
-    write_results(run_dir, plan, trainer, monitor, final, part_s)
+    with contextlib.ExitStack() as holding:  # the run folder, held from here to the end (RunFolder.held)
+        if resume is not None and resume.is_dir():
+            holding.enter_context(RunFolder(resume).held())
+        plan = resumed_plan(resume, params, given) if resume is not None else new_plan(params, given)
+        if plan is None:  # a finished run with nothing to continue: left as it is
+            return
+        trainer, train_env = make_trainer(plan, resume)
+        if interrupted:  # in the seconds of making the envs and the agent: nothing is written yet
+            typer.echo("man train: interrupted before training started; nothing was written", err=True)
+            raise typer.Exit(128 + interrupted[0])
+        run_dir = resume if resume is not None else RunFolder.make_new(out, plan.env, trainer.config.agent,
+                                                                       params["force"], holding).path
+        write_config(run_dir, plan, trainer.config)
+        final, monitor, part_s = run_live(run_dir, plan, trainer, train_env, params["quiet"], params["log_every"],
+                                          interrupted)
+        write_results(run_dir, plan, trainer, monitor, final, part_s)

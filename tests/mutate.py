@@ -444,6 +444,14 @@ MUTANTS = [
     mutant("checkpoint-not-atomic", "checkpoint.pt is written in place: a crash half way leaves half a checkpoint",
            "harness/runfolder.py", "    torch.save(obj, tmp)\n    os.replace(tmp, path)", "    torch.save(obj, path)",
            "tests/test_resume.py::test_a_crash_while_writing_keeps_the_previous_checkpoint"),
+    mutant("folder-not-held", "a second 'man train' on a run in progress is not refused, and writes its checkpoint "
+           "beside the first's", "harness/runfolder.py",
+           "                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)", "                    pass",
+           "tests/test_resume.py::test_a_run_in_progress_refuses_a_second_man_train_on_its_folder"),
+    mutant("folder-held-after-its-run", "the hold on a run folder outlives its run: in one process, a second run of "
+           "the folder is refused", "harness/runfolder.py", "        finally:\n            os.close(fd)",
+           "        finally:\n            pass",
+           "tests/test_resume.py::test_resume_lengthens_a_finished_run_and_refuses_other_options"),
     mutant("compare-reuses-changed-run", "man compare reuses a finished run whose settings differ from its own",
            "harness/jobs.py", "    changed = changed_setting(record, job)\n    if changed is not None:",
            "    changed = changed_setting(record, job)\n    if False:",

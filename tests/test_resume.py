@@ -77,6 +77,27 @@ def test_interrupted_and_resumed_equals_uninterrupted(how, reference, tmp_path):
     same_run(reference, out)
 
 
+def test_a_run_in_progress_refuses_a_second_man_train_on_its_folder(reference, tmp_path):
+    """Two processes on one folder would write one checkpoint.pt.tmp at once and rename a mix
+    of the two (it happened: 'man compare' run again while its first runs still went)."""
+    out = tmp_path / "run"
+    process = start(out)
+    try:
+        for args in (["--resume", out], ["maze", "--steps", 6000, *RUN, "--out", out, "--force"]):
+            result = man_("train", *args)
+            assert result.exit_code == 2 and f"{out} is in use: another 'man train' is training it" in result.stderr, \
+                result.output
+            assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+        assert (out / "checkpoint.pt").is_file() and (out / "metrics.csv").is_file()  # --force deleted nothing
+    finally:
+        process.send_signal(signal.SIGINT)
+        process.communicate(timeout=60)
+    assert process.returncode == 128 + signal.SIGINT
+    result = man_("train", "--resume", out)  # the first has ended, and its hold with it
+    assert result.exit_code == 0, result.output
+    same_run(reference, out)
+
+
 def test_an_interrupted_comparison_resumes_its_runs_from_their_checkpoints(reference, tmp_path):
     run = tmp_path / "c" / "maze-3d-man-s0"  # the folder 'man compare' gives this run
     process = start(run)
