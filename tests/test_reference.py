@@ -95,6 +95,11 @@ DRIVER = textwrap.dedent('''
     import numpy as np
     import torch
 
+    # one thread, as in the tests' own process (conftest.py): on torch's default of one per core
+    # this loop took 104 s where one thread took 17 s, beside two training runs on the 2 cores,
+    # and ran past the 600 s timeout in the portable-kernel pass of .ci/run
+    torch.set_num_threads(1)
+
     from goal_maze import GoalMaze, greedy_success  # tests/goal_maze.py: gymnasium and numpy only
     from reference import *  # the pasted block
 
