@@ -16,12 +16,10 @@ import subprocess
 import sys
 import time
 
-import typer
-
 from harness.display import runs_progress
 from harness.environments import pip_hint
 from harness.errors import fail
-from harness.jobs import Job, as_resumed, job_ended
+from harness.jobs import Job, as_resumed, interrupted, job_ended, sigterm_as_ctrl_c
 from harness.runfolder import RunFolder
 
 # man compare --ray: every run a Ray task, placed by Ray across the cluster. The run folders are
@@ -100,8 +98,9 @@ def run_jobs_on_ray(jobs: list[Job], address: str, cpus: float, gpus: float, wor
     progress = runs_progress(quiet)
     overall = progress.add_task("runs on Ray", total=len(jobs))
     bars: dict[str, object] = {}  # the runs under way: the first that wrote a metrics.csv row
+    terminated: list[int] = []
     try:
-        with progress:
+        with progress, sigterm_as_ctrl_c() as terminated:
             while pending:
                 done, _ = ray.wait(list(pending), num_returns=len(pending), timeout=0.25)
                 for ref in done:
@@ -121,7 +120,7 @@ def run_jobs_on_ray(jobs: list[Job], address: str, cpus: float, gpus: float, wor
                         bars[job.name] = progress.add_task(job.name, total=job.steps)
                     if job.name in bars:
                         progress.update(bars[job.name], completed=step)
-    except KeyboardInterrupt:  # the queued tasks are cancelled; each run under way writes a checkpoint and stops
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the queued tasks cancelled; each run under way checkpoints and stops
         started = {ref: job for ref, job in pending.items() if RunFolder(job.run_dir).log.is_file()}
         for ref, job in pending.items():
             if ref not in started:
@@ -129,10 +128,7 @@ def run_jobs_on_ray(jobs: list[Job], address: str, cpus: float, gpus: float, wor
         for job in started.values():
             RunFolder(job.run_dir).stop.touch()
         ray.wait(list(started), num_returns=len(started), timeout=120)
-        unfinished = [job for job in pending.values() if not RunFolder(job.run_dir).summary.is_file()]
-        typer.echo(f"interrupted; {len(unfinished)} runs unfinished. The same command goes on "
-                   "(finished runs are kept, unfinished ones resume from their checkpoints)", err=True)
-        raise typer.Exit(130)
+        interrupted(terminated, sum(not RunFolder(job.run_dir).summary.is_file() for job in pending.values()))
     finally:
         ray.shutdown()
     return failed

@@ -8,7 +8,9 @@ Imports, of the harness, errors, environments, runfolder and display; of the pro
 
 from __future__ import annotations
 
+import contextlib
 import json
+import signal
 import subprocess
 import sys
 import time
@@ -143,6 +145,33 @@ def job_ended(progress: Progress, job: Job, code) -> bool:
     return False
 
 
+@contextlib.contextmanager
+def sigterm_as_ctrl_c():
+    """Within the block, SIGTERM (``kill PID``, a batch system's stop) raises KeyboardInterrupt
+    as Ctrl-C does, so that the comparison stops its runs instead of dying and leaving them
+    going; yields the list of the SIGTERMs that came, which tells the two apart (Ray's wait
+    lets a KeyboardInterrupt through, but as a new one: a subclass would not survive it)."""
+    came: list[int] = []
+
+    def stop(signum, frame):
+        came.append(signum)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield came
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def interrupted(terminated: list[int], unfinished: int):
+    """The end of a comparison stopped by Ctrl-C, or by SIGTERM where ``terminated`` (from
+    :func:`sigterm_as_ctrl_c`) holds one: what is left, and the exit."""
+    typer.echo(f"interrupted; {unfinished} runs unfinished. The same command goes on "
+               "(finished runs are kept, unfinished ones resume from their checkpoints)", err=True)
+    raise typer.Exit(128 + (signal.SIGTERM if terminated else signal.SIGINT))
+
+
 def run_jobs(jobs: list[Job], workers: int, quiet: bool) -> list[Job]:
     """Run the jobs as 'man train' processes, ``workers`` at a time, by ``cost``, with a
     progress bar per run and one for all; returns the jobs that failed. Each run's output
@@ -153,8 +182,9 @@ def run_jobs(jobs: list[Job], workers: int, quiet: bool) -> list[Job]:
     progress = runs_progress(quiet)
     overall = progress.add_task("runs", total=len(jobs))
     command = [sys.executable, str(CLI), "train"]
+    terminated: list[int] = []
     try:
-        with progress:
+        with progress, sigterm_as_ctrl_c() as terminated:
             while pending or active:
                 while pending and len(active) < workers:
                     job = pending.popleft()
@@ -173,10 +203,10 @@ def run_jobs(jobs: list[Job], workers: int, quiet: bool) -> list[Job]:
                     if not job_ended(progress, job, process.returncode):
                         failed.append(job)
                 time.sleep(0.25)
-    except KeyboardInterrupt:  # the runs got the Ctrl-C too: each saves a checkpoint and stops
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: each run saves a checkpoint and stops
         for process, *_ in active.values():
+            if terminated:  # Ctrl-C reaches the runs from the terminal, a kill this process only: passed on
+                process.send_signal(signal.SIGTERM)
             process.wait()
-        typer.echo(f"interrupted; {len(active) + len(pending)} runs unfinished. The same command goes on "
-                   "(finished runs are kept, unfinished ones resume from their checkpoints)", err=True)
-        raise typer.Exit(130)
+        interrupted(terminated, len(active) + len(pending))
     return failed

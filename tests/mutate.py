@@ -452,6 +452,12 @@ MUTANTS = [
            "the folder is refused", "harness/runfolder.py", "        finally:\n            os.close(fd)",
            "        finally:\n            pass",
            "tests/test_resume.py::test_resume_lengthens_a_finished_run_and_refuses_other_options"),
+    mutant("compare-killed-leaves-runs-going", "SIGTERM to 'man compare' is not passed on: its runs go on to their "
+           "end after it", "harness/jobs.py", "                process.send_signal(signal.SIGTERM)\n",
+           "                pass\n", "tests/test_resume.py::test_a_comparison_killed_stops_its_runs_at_a_checkpoint"),
+    mutant("compare-dies-on-sigterm", "SIGTERM kills 'man compare' outright and leaves its runs going",
+           "harness/jobs.py", "        with progress, sigterm_as_ctrl_c() as terminated:", "        with progress:",
+           "tests/test_resume.py::test_a_comparison_killed_stops_its_runs_at_a_checkpoint"),
     mutant("compare-reuses-changed-run", "man compare reuses a finished run whose settings differ from its own",
            "harness/jobs.py", "    changed = changed_setting(record, job)\n    if changed is not None:",
            "    changed = changed_setting(record, job)\n    if False:",

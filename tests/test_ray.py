@@ -108,14 +108,15 @@ def test_a_run_whose_node_is_lost_resumes_on_another_node_and_ends_as_the_uninte
     assert (run_dir / "metrics.csv").read_bytes() == (tmp_path / "local" / "maze-2d-man-s0" / "metrics.csv").read_bytes()
 
 
-def test_ctrl_c_on_the_driver_stops_the_runs_at_a_checkpoint_and_the_same_command_goes_on(tmp_path):
+@pytest.mark.parametrize("how", ["SIGINT", "SIGTERM"])  # Ctrl-C, and kill (a batch system's stop)
+def test_ctrl_c_on_the_driver_stops_the_runs_at_a_checkpoint_and_the_same_command_goes_on(how, tmp_path):
     args = ["--agents", "man", "--steps", 20000, "--eval-every", 0, "--checkpoint-every", 1000, "--ray", "local", "--jobs", 1]
     process = compare(*args, out=tmp_path / "ray")
     run_dir = (tmp_path / "ray" / "maze-2d-man-s0").resolve()
     wait_for_a_checkpoint(process, run_dir)
-    process.send_signal(signal.SIGINT)
+    process.send_signal(getattr(signal, how))
     _, err = process.communicate(timeout=180)
-    assert process.returncode == 130 and "interrupted; 1 runs unfinished" in err, err[-2000:]
+    assert process.returncode == 128 + getattr(signal, how) and "interrupted; 1 runs unfinished" in err, err[-2000:]
     assert "interrupted at step" in (run_dir / "train.log").read_text()  # the run wrote its checkpoint and stopped
     assert not (run_dir / "summary.json").exists()
     assert "1 resumed from their checkpoints" in " ".join(finished(compare(*args, out=tmp_path / "ray")).split())

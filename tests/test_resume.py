@@ -1,6 +1,7 @@
 """Runs that survive: checkpoint, resume, Ctrl-C, kill -9, divergence, bad --resume input."""
 
 import csv
+import fcntl
 import json
 import os
 import signal
@@ -106,6 +107,33 @@ def test_an_interrupted_comparison_resumes_its_runs_from_their_checkpoints(refer
     result = man_("compare", "maze", "--agents", "man", "--seeds", 1, "--steps", 6000, *RUN, "--out", tmp_path / "c")
     assert result.exit_code == 0, result.output
     assert "(1 resumed from their checkpoints)" in " ".join(result.output.split())
+    same_run(reference, run)
+
+
+def test_a_comparison_killed_stops_its_runs_at_a_checkpoint(reference, tmp_path):
+    """``kill PID`` of 'man compare' reaches it alone: it passes the SIGTERM on to each run under
+    way, which writes a checkpoint and stops, and exits 143; the same command goes on. (Before,
+    the comparison died and left its runs going, and a second one wrote beside them.)"""
+    out = tmp_path / "c"
+    run = out / "maze-3d-man-s0"
+    compare = [str(a) for a in ("compare", "maze", "--agents", "man", "--seeds", 1, "--steps", 6000, *RUN, "--out", out)]
+    process = subprocess.Popen([sys.executable, "-m", "cli", *compare], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True)
+    deadline = time.time() + 120
+    while not (run / "checkpoint.pt").exists():
+        assert process.poll() is None and time.time() < deadline, process.communicate()
+        time.sleep(0.02)
+    process.send_signal(signal.SIGTERM)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 143 and "interrupted; 1 runs unfinished" in stderr, stderr
+    assert not (run / "model.pt").exists()  # stopped, not left to run to its end
+    fd = os.open(run, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # and gone: no 'man train' holds the folder any more
+    finally:
+        os.close(fd)
+    result = man_(*compare)
+    assert result.exit_code == 0 and "(1 resumed from their checkpoints)" in " ".join(result.output.split()), result.output
     same_run(reference, run)
 
 
