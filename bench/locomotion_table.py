@@ -4,7 +4,12 @@ curves, their wall time and steps/s, and a figure per env of our curves over the
 
     python bench/locomotion_table.py runs/loco-cheetah runs/loco-hopper --out docs/reproduction/locomotion
 
-Each argument is a 'man compare' folder; its finished runs are grouped by env and agent. The
+Each argument is a 'man compare' folder; its finished runs are grouped by env and agent. Run
+folders stay on the machine that ran them, so ``--out`` also keeps the record the table is
+drawn from: ``curves.csv`` (each group's mean and std at each step that all its runs reached)
+and ``runs.csv`` (each run's steps, wall time and steps/s). A group that none of the folders
+holds is taken from that record: a table can grow one agent at a time, across machines. A
+group that a folder holds is recomputed from its runs, whatever the record says. The
 published rows are ``docs/reproduction/locomotion/published.csv`` (their source is named in
 ``published.md`` beside it): mean and sample std over 9 seeds, evaluated as ours are (5,000
 steps at ε 0.001 after every 10k training steps). A step that a group's runs have not all
@@ -59,6 +64,23 @@ def published() -> dict[tuple[str, str], dict[int, tuple[float, float]]]:
     return curves
 
 
+def kept(out: Path | None) -> dict[tuple[str, str], dict]:
+    """(env, agent) -> {"curve": {step: (mean, std)}, "runs": [...]} as written to ``out`` last time."""
+    if out is None or not (out / "curves.csv").exists():
+        return {}
+    groups: dict[tuple[str, str], dict] = {}
+    with open(out / "curves.csv") as f:
+        for row in csv.DictReader(f):
+            group = groups.setdefault((row["env"], row["agent"]), {"curve": {}, "runs": []})
+            group["curve"][int(row["step"])] = (float(row["mean"]), float(row["std"]))
+    with open(out / "runs.csv") as f:
+        for row in csv.DictReader(f):
+            groups[row["env"], row["agent"]]["runs"].append(
+                {"name": row["run"], "steps": int(row["steps"]), "wall_s": float(row["wall_s"]),
+                 "steps_per_s": float(row["steps_per_s"])})
+    return groups
+
+
 def curve(runs: list[dict]) -> dict[int, tuple[float, float]]:
     """{step: (mean, std)} over the runs, at the steps that every run has reached."""
     steps = set.intersection(*(set(run["returns"]) for run in runs))
@@ -76,16 +98,20 @@ def band(ax, points: dict[int, tuple[float, float]], label: str, alpha: float, *
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("folders", nargs="+", type=Path, help="'man compare' folders")
+    parser.add_argument("folders", nargs="*", type=Path, help="'man compare' folders (none: the record in --out alone)")
     parser.add_argument("--out", type=Path, help="write table.csv and ENV.png here")
     args = parser.parse_args(argv)
-    ours, theirs = our_runs(args.folders), published()
+    found, theirs = our_runs(args.folders), published()
+    ours = {key: {"curve": curve(runs), "runs": runs} for key, runs in found.items()}
+    for key, group in kept(args.out).items():
+        if key not in ours:
+            print(f"{key[0]} {key[1]}: from {args.out}, {len(group['runs'])} runs (no folder holds them)")
+            ours[key] = group
     rows = []
     order = list(OURS)
     for env in sorted({env for env, _ in ours}):
         for agent in sorted((a for e, a in ours if e == env), key=lambda a: order.index(a) if a in order else len(order)):
-            runs = ours[env, agent]
-            points = curve(runs)
+            points, runs = ours[env, agent]["curve"], ours[env, agent]["runs"]
             rows.append({"env": env, "source": "ours", "agent": OURS.get(agent, agent), "seeds": len(runs),
                          **{f"{n // 1000}k": f"{points[n][0]:.0f} ± {points[n][1]:.0f}" if n in points else "" for n in AT},
                          "wall_s": " / ".join(f"{run['wall_s']:.0f}" for run in runs),
@@ -107,6 +133,17 @@ def main(argv=None) -> int:
         writer = csv.DictWriter(f, fieldnames=columns)
         writer.writeheader()
         writer.writerows(rows)
+    with open(args.out / "curves.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["env", "agent", "step", "mean", "std"])
+        for (env, agent), group in sorted(ours.items()):
+            writer.writerows([env, agent, step, round(m, 4), round(sd, 4)] for step, (m, sd) in sorted(group["curve"].items()))
+    with open(args.out / "runs.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["env", "agent", "run", "steps", "wall_s", "steps_per_s"])
+        for (env, agent), group in sorted(ours.items()):
+            writer.writerows([env, agent, run["name"], run["steps"], round(run["wall_s"], 1), round(run["steps_per_s"], 1)]
+                             for run in group["runs"])
     import matplotlib
 
     matplotlib.use("Agg")
@@ -117,11 +154,12 @@ def main(argv=None) -> int:
         for key, label in THEIRS.items():
             if (env, key) in theirs:
                 band(ax, theirs[env, key], f"published {label} (9 seeds)", linestyle="--", linewidth=1, alpha=0.08)
-        for (e, agent), runs in sorted(ours.items()):
+        for (e, agent), group in sorted(ours.items()):
             if e == env:
-                band(ax, curve(runs), f"ours {OURS.get(agent, agent)} ({len(runs)} seed{'s' if len(runs) > 1 else ''})", linewidth=2,
+                seeds = len(group["runs"])
+                band(ax, group["curve"], f"ours {OURS.get(agent, agent)} ({seeds} seed{'s' if seeds > 1 else ''})", linewidth=2,
                      alpha=0.2, color=COLOURS.get(agent))
-        reached = max(max(run["returns"], default=0) for (e, _), runs in ours.items() if e == env for run in runs)
+        reached = max(max(group["curve"], default=0) for (e, _), group in ours.items() if e == env)
         ax.set_xlim(0, max(reached, 100_000) * 1.05)
         ax.set_xlabel("training steps")
         ax.set_ylabel("evaluation return (5,000 steps, ε 0.001)")

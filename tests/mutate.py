@@ -458,6 +458,12 @@ MUTANTS = [
     mutant("compare-dies-on-sigterm", "SIGTERM kills 'man compare' outright and leaves its runs going",
            "harness/jobs.py", "        with progress, sigterm_as_ctrl_c() as terminated:", "        with progress:",
            "tests/test_resume.py::test_a_comparison_killed_stops_its_runs_at_a_checkpoint"),
+    mutant("table-record-over-runs", "bench/locomotion_table.py draws a group from its kept record though a folder "
+           "holds its runs", "bench/locomotion_table.py", "        if key not in ours:\n", "        if True:\n",
+           f"{LOCOMOTION}::test_compare_and_plot_take_discretised_runs"),
+    mutant("table-record-dropped", "bench/locomotion_table.py leaves out the groups that only its kept record holds",
+           "bench/locomotion_table.py", "            ours[key] = group\n", "            pass\n",
+           f"{LOCOMOTION}::test_compare_and_plot_take_discretised_runs"),
     mutant("compare-reuses-changed-run", "man compare reuses a finished run whose settings differ from its own",
            "harness/jobs.py", "    changed = changed_setting(record, job)\n    if changed is not None:",
            "    changed = changed_setting(record, job)\n    if False:",

@@ -2,6 +2,7 @@
 ``man train ENV --bins K``: the mapping by hand, the errors, resume, compare and a learning test."""
 
 import copy
+import csv
 import importlib.util
 import json
 import pickle
@@ -9,6 +10,7 @@ import subprocess
 import sys
 import time
 from fractions import Fraction
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -221,6 +223,28 @@ def test_compare_and_plot_take_discretised_runs(tmp_path):
     assert (out / "return.png").is_file() and not (out / "success.png").exists()
     assert man_("plot", out, "--out", tmp_path / "again").exit_code == 0
     assert (tmp_path / "again" / "summary.csv").read_text().splitlines()[1:] == rows[1:]
+
+    # bench/locomotion_table.py: a group that a folder holds is recomputed from its runs (the
+    # record's stale row for it is dropped), a group only in the record is kept as written
+    table = importlib.util.module_from_spec(importlib.util.spec_from_file_location(
+        "locomotion_table", Path(__file__).resolve().parent.parent / "bench" / "locomotion_table.py"))
+    table.__spec__.loader.exec_module(table)
+    record = tmp_path / "record"
+    record.mkdir()
+    (record / "curves.csv").write_text("env,agent,step,mean,std\nHopperBulletEnv-v0,man,100,-5.0,0.0\n"
+                                       "HopperBulletEnv-v0,dqn,100000,12.5,3.25\nHopperBulletEnv-v0,dqn,300000,40.0,2.0\n")
+    (record / "runs.csv").write_text("env,agent,run,steps,wall_s,steps_per_s\nHopperBulletEnv-v0,man,old,200,1.0,200.0\n"
+                                     "HopperBulletEnv-v0,dqn,a,300000,1000.0,300.0\nHopperBulletEnv-v0,dqn,b,300000,1500.0,200.0\n")
+    assert table.main([str(out), "--out", str(record)]) == 0
+    curves = {(r["agent"], int(r["step"])): float(r["mean"]) for r in csv.DictReader(open(record / "curves.csv"))}
+    for agent in ("man", "branch"):
+        evals = {int(r["step"]): float(r["mean_return"]) for r in csv.DictReader(open(out / f"HopperBulletEnv-v0-{agent}-s0" / "eval.csv"))}
+        assert {step: mean for (a, step), mean in curves.items() if a == agent} == pytest.approx(evals, abs=1e-4)
+    assert curves["dqn", 100_000] == 12.5 and curves["dqn", 300_000] == 40.0
+    rows = {r["agent"]: r for r in csv.DictReader(open(record / "table.csv")) if r["source"] == "ours"}
+    assert (rows["DQN"]["seeds"], rows["DQN"]["100k"], rows["DQN"]["300k"], rows["DQN"]["500k"]) == ("2", "12 ± 3", "40 ± 2", "")
+    assert rows["DQN"]["wall_s"] == "1000 / 1500" and rows["MAN"]["seeds"] == "1" and "old" not in (record / "runs.csv").read_text()
+    assert (record / "Hopper.png").is_file()
 
 
 class Reach(gym.Env):
