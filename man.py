@@ -1047,6 +1047,7 @@ class QNetworks(nn.Module):
         self.register_buffer("code_offsets", torch.tensor(self.offsets[:-1]) - self.features, persistent=False)
         self.register_buffer("code_mask", code_mask)
         self.register_buffer("valid", valid)
+        self.padded = min(self.nvec) < max(self.nvec)  # a head with fewer outputs than the widest
 
     def layers(self):
         """The (weight, bias) of each layer. Read from the ParameterLists' own dicts: indexing
@@ -1079,7 +1080,9 @@ class QNetworks(nn.Module):
             h = torch.baddbmm(bias, h, weight)  # (n, B, out): n matmuls in one call
             if layer < len(layers) - 1:
                 h = torch.relu(h)
-        return h.masked_fill(~self.valid[:, None, :], -math.inf)
+        # the padding past K^k; where there is none, not a pass over every output for nothing
+        # (a sixth of a DQN update on HalfCheetah's 15,625 outputs)
+        return h.masked_fill(~self.valid[:, None, :], -math.inf) if self.padded else h
 
     def level(self, k, u_k):
         """``Q^{k+1}(u^{k+1}, ·)`` of one head: (B, width) -> (B, K^{k+1})."""

@@ -375,6 +375,8 @@ MUTANTS = [
            "v_next = torch.stack([q_target(j, s_next, A_next)", "v_next = torch.stack([q_online(j, s_next, A_next)", DEEP),
     mutant("masks-ignored", "masked() lets the invalid actions through", "man.py",
            "return q if valid_k is None else q.masked_fill(~valid_k, -math.inf)", "return q", DEEP),
+    mutant("padding-not-masked", "the stacked heads leave the padding past K^k unmasked, where heads differ in K",
+           "man.py", "        self.padded = min(self.nvec) < max(self.nvec)", "        self.padded = False", DEEP),
     mutant("flat-q-gamma-ignored", "flat tabular Q-learning's target ignores its γ", "man.py",
            "y = float(reward) + self.gamma * (1 - float(terminated)) * self.q(next_state).max()",
            "y = float(reward) + 1.0 * (1 - float(terminated)) * self.q(next_state).max()", LEARNING),
