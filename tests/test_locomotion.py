@@ -245,6 +245,17 @@ def test_compare_and_plot_take_discretised_runs(tmp_path):
     assert (rows["DQN"]["seeds"], rows["DQN"]["100k"], rows["DQN"]["300k"], rows["DQN"]["500k"]) == ("2", "12 ± 3", "40 ± 2", "")
     assert rows["DQN"]["wall_s"] == "1000 / 1500" and rows["MAN"]["seeds"] == "1" and "old" not in (record / "runs.csv").read_text()
     assert (record / "Hopper.png").is_file()
+    # a run's config.json, summary.json and eval.csv alone (what is committed of a run, without
+    # its weights) give the table what its whole folder gives
+    small = tmp_path / "small"
+    for agent in ("man", "branch"):
+        (small / f"HopperBulletEnv-v0-{agent}-s0").mkdir(parents=True)
+        for name in ("config.json", "summary.json", "eval.csv"):
+            (small / f"HopperBulletEnv-v0-{agent}-s0" / name).write_bytes((out / f"HopperBulletEnv-v0-{agent}-s0" / name).read_bytes())
+    assert table.main([str(small), "--out", str(tmp_path / "from-small")]) == 0
+    assert table.main([str(out), "--out", str(tmp_path / "from-folders")]) == 0
+    for name in ("table.csv", "curves.csv", "runs.csv"):
+        assert (tmp_path / "from-small" / name).read_text() == (tmp_path / "from-folders" / name).read_text()
 
 
 class Reach(gym.Env):
