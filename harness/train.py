@@ -79,10 +79,11 @@ def resumed_plan(run_dir: Path, params: dict, given: set[str]) -> RunPlan | None
     --steps if given; None for a finished run with nothing to continue."""
     folder = RunFolder(run_dir)
     record, state = folder.read_checkpoint()
-    changed = sorted(given - {"resume", "steps", "quiet", "keep_checkpoint", "log_every"})
+    changed = sorted(given - {"resume", "steps", "quiet", "keep_checkpoint", "log_every", "threads"})
     if changed:
         fail(f"{'ENV' if changed[0] == 'env' else '--' + changed[0].replace('_', '-')} would change the "
-             "resumed run: beside --resume only --steps (raised), --quiet, --log-every and --keep-checkpoint/--drop-checkpoint may be given")
+             "resumed run: beside --resume only --steps (raised), --threads, --quiet, --log-every and "
+             "--keep-checkpoint/--drop-checkpoint may be given")
     steps = params["steps"] if "steps" in given else record["steps"]
     if steps < record["steps"]:
         fail(f"--steps {steps} is below the run's {record['steps']}: a resumed run can only be lengthened")
@@ -92,7 +93,7 @@ def resumed_plan(run_dir: Path, params: dict, given: set[str]) -> RunPlan | None
         return None
     keep = params["keep_checkpoint"] if "keep_checkpoint" in given else record.get("keep_checkpoint")
     return RunPlan(record["env"], record["env_id"], record["env_kwargs"], {**recorded_settings(record), "steps": steps},
-                   record["preset"], record["threads"], record["env"] not in DROP_CHECKPOINT if keep is None else keep,
+                   record["preset"], params["threads"] if "threads" in given else record["threads"], record["env"] not in DROP_CHECKPOINT if keep is None else keep,
                    record.get("tensorboard", False), record.get("portable_kernels", False), state)
 
 

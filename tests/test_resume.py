@@ -158,8 +158,9 @@ def test_resume_lengthens_a_finished_run_and_refuses_other_options(reference, tm
     assert {p.name: p.read_bytes() for p in short.iterdir()} == before
     (short / "best.pt").write_bytes((reference / "model.pt").read_bytes())  # best.pt of rows the checkpoint does not hold
     before_wall = json.loads((short / "summary.json").read_text())["wall_s"]
-    assert man_("train", "--resume", short, "--steps", 6000).exit_code == 0
+    assert man_("train", "--resume", short, "--steps", 6000, "--threads", 2).exit_code == 0  # a machine with more cores
     same_run(reference, short)  # best.pt comes back from the checkpoint
+    assert json.loads((short / "config.json").read_text())["threads"] == 2
     summary = json.loads((short / "summary.json").read_text())
     assert summary["wall_s"] >= before_wall + summary["wall_s_resumed"] - 0.5  # the whole run's, not this part's
 
