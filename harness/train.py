@@ -92,8 +92,9 @@ def resumed_plan(run_dir: Path, params: dict, given: set[str]) -> RunPlan | None
                    "(--steps N, larger, lengthens it)")
         return None
     keep = params["keep_checkpoint"] if "keep_checkpoint" in given else record.get("keep_checkpoint")
+    threads = params["threads"] if "threads" in given else record["threads"]  # a machine with more cores
     return RunPlan(record["env"], record["env_id"], record["env_kwargs"], {**recorded_settings(record), "steps": steps},
-                   record["preset"], params["threads"] if "threads" in given else record["threads"], record["env"] not in DROP_CHECKPOINT if keep is None else keep,
+                   record["preset"], threads, record["env"] not in DROP_CHECKPOINT if keep is None else keep,
                    record.get("tensorboard", False), record.get("portable_kernels", False), state)
 
 

@@ -460,6 +460,10 @@ MUTANTS = [
     mutant("compare-dies-on-sigterm", "SIGTERM kills 'man compare' outright and leaves its runs going",
            "harness/jobs.py", "        with progress, sigterm_as_ctrl_c() as terminated:", "        with progress:",
            "tests/test_resume.py::test_a_comparison_killed_stops_its_runs_at_a_checkpoint"),
+    mutant("resume-threads-ignored", "--threads beside --resume is taken and then ignored: the run goes on at "
+           "its old thread count", "harness/train.py",
+           '    threads = params["threads"] if "threads" in given else record["threads"]',
+           '    threads = record["threads"]', f"{RESUME}::test_resume_lengthens_a_finished_run_and_refuses_other_options"),
     mutant("table-record-over-runs", "bench/locomotion_table.py draws a group from its kept record though a folder "
            "holds its runs", "bench/locomotion_table.py", "        if key not in ours:\n", "        if True:\n",
            f"{LOCOMOTION}::test_compare_and_plot_take_discretised_runs"),
