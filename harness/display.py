@@ -54,8 +54,9 @@ def tensorboard_writer():
 
     def writer(run_dir: Path, step: int):
         # purge_step: a resumed run hides the events of the steps after its checkpoint, which
-        # it plays again, as metrics.csv drops their rows
-        return SummaryWriter(str(RunFolder(run_dir).tensorboard), purge_step=step or None)
+        # it plays again, as metrics.csv drops their rows; those of the checkpoint's own step
+        # (an episode's end, an evaluation) came before it and stay
+        return SummaryWriter(str(RunFolder(run_dir).tensorboard), purge_step=step + 1 if step else None)
 
     return writer
 

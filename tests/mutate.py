@@ -443,6 +443,12 @@ MUTANTS = [
            '        self.metrics_file = open(self.folder.metrics, "a" if rows[0] else "w", newline="")', RESUME,
            more=(('        self.metrics.writerows([["step", "episode", "return", "length", "success", *names], *self.metric_rows])',
                   '        if not rows[0]:\n            self.metrics.writerow(["step", "episode", "return", "length", "success", *names])'),)),
+    mutant("tensorboard-replayed-steps-kept", "a resumed run's TensorBoard keeps the events of the steps after its "
+           "checkpoint, which it logs again", "harness/display.py",
+           "purge_step=step + 1 if step else None)", "purge_step=None)", RESUME),
+    mutant("tensorboard-checkpoint-step-purged", "a resumed run's TensorBoard drops the events of its checkpoint's own "
+           "step (an evaluation there is lost)", "harness/display.py",
+           "purge_step=step + 1 if step else None)", "purge_step=step or None)", RESUME),
     mutant("checkpoint-not-atomic", "checkpoint.pt is written in place: a crash half way leaves half a checkpoint",
            "harness/runfolder.py", "    torch.save(obj, tmp)\n    os.replace(tmp, path)", "    torch.save(obj, path)",
            "tests/test_resume.py::test_a_crash_while_writing_keeps_the_previous_checkpoint"),

@@ -324,15 +324,26 @@ def scalars(run_dir) -> dict:
 
 
 def test_tensorboard_logs_the_csv_columns_and_a_resumed_run_hides_its_replayed_steps(tmp_path):
+    """Killed after a checkpoint and resumed: TensorBoard holds what the CSVs hold. Every
+    checkpoint falls on an evaluation's step (1,000 each), whose events came before it and stay;
+    the kill comes once episodes after the checkpoint are logged, which the resumed run plays again."""
     pytest.importorskip("tensorboard")
     out = tmp_path / "run"
     process = subprocess.Popen([sys.executable, "-m", "cli", "train", "maze", "--steps", "3000", *RUN, "--tensorboard",
-                                "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                "--checkpoint-every", "1000", "--out", str(out)],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def after_the_checkpoint() -> bool:  # an episode's row past the first checkpoint (step 1,000)
+        if not (out / "checkpoint.pt").exists():
+            return False
+        with open(out / "metrics.csv") as f:
+            return any(line[:1].isdigit() and int(line.split(",")[0]) > 1000 for line in f if line.endswith("\n"))
+
     deadline = time.time() + 120
-    while not (out / "checkpoint.pt").exists():
+    while not after_the_checkpoint():
         assert process.poll() is None and time.time() < deadline, process.communicate()
         time.sleep(0.02)
-    time.sleep(0.5)  # episodes after the checkpoint, which the resumed run plays again
+    assert process.poll() is None  # killed for real, not after the end
     process.kill()
     process.communicate()
     assert man_("train", "--resume", out).exit_code == 0
