@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 import types
+from pathlib import Path
 
 import pytest
 import torch
@@ -273,7 +274,12 @@ def test_ctrl_c_while_starting_is_one_line_and_writes_nothing(tmp_path):
     """Ctrl-C in the second or two it takes to import torch."""
     process = subprocess.Popen([sys.executable, "-m", "cli", "train", "maze", "--out", str(tmp_path / "run")],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(0.5)  # python is up (0.02 s), torch not yet imported (1.5 s here)
+    # the signal once torch's library is loaded, while its import goes on (a second here), not
+    # after a fixed wait: a fast machine is done importing in less time than a slow one's wait
+    maps, deadline = Path(f"/proc/{process.pid}/maps"), time.time() + 60
+    while maps.exists() and "libtorch" not in maps.read_text(errors="replace"):
+        assert process.poll() is None and time.time() < deadline, process.communicate()
+        time.sleep(0.001)
     process.send_signal(signal.SIGINT)
     _, stderr = process.communicate(timeout=60)
     assert process.returncode == 130 and stderr.strip() == "man: interrupted while starting; nothing was written", stderr
