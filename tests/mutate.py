@@ -52,6 +52,7 @@ DEEP, TARGETS, TABULAR = "tests/test_deep.py", "tests/test_targets.py", "tests/t
 LEARNING, RESUME, REPLAY = "tests/test_learning.py", "tests/test_resume.py", "tests/test_replay.py"
 ENVS, STACK, ATARI = "tests/test_envs.py", "tests/test_stack.py", "tests/test_atari.py"
 TRAINING, LOCOMOTION, REFERENCE = "tests/test_training.py", "tests/test_locomotion.py", "tests/test_reference.py"
+TENSORBOARD = f"{RESUME}::test_tensorboard_logs_the_csv_columns_and_a_resumed_run_hides_its_replayed_steps"
 
 MUTANTS = [
     # -- the target network ---------------------------------------------------------------
@@ -445,10 +446,10 @@ MUTANTS = [
                   '        if not rows[0]:\n            self.metrics.writerow(["step", "episode", "return", "length", "success", *names])'),)),
     mutant("tensorboard-replayed-steps-kept", "a resumed run's TensorBoard keeps the events of the steps after its "
            "checkpoint, which it logs again", "harness/display.py",
-           "purge_step=step + 1 if step else None)", "purge_step=None)", RESUME),
+           "purge_step=step + 1 if step else None)", "purge_step=None)", TENSORBOARD),
     mutant("tensorboard-checkpoint-step-purged", "a resumed run's TensorBoard drops the events of its checkpoint's own "
            "step (an evaluation there is lost)", "harness/display.py",
-           "purge_step=step + 1 if step else None)", "purge_step=step or None)", RESUME),
+           "purge_step=step + 1 if step else None)", "purge_step=step or None)", TENSORBOARD),
     mutant("checkpoint-not-atomic", "checkpoint.pt is written in place: a crash half way leaves half a checkpoint",
            "harness/runfolder.py", "    torch.save(obj, tmp)\n    os.replace(tmp, path)", "    torch.save(obj, path)",
            "tests/test_resume.py::test_a_crash_while_writing_keeps_the_previous_checkpoint"),
