@@ -1,51 +1,384 @@
 """Multi-Action Networks (MAN) learning: the algorithm, then the engineering it runs on.
 
-Wang, Bartsch, Barati Farimani, "MAN: Multi-Action Networks Learning" (CMU). An action of
-N sub-actions, a = (a^1, ..., a^n) in A^1 x ... x A^n (Definition 1), is chosen one sub-action
-after another. Sub-action k has its own value function Q^k(u^k, a^k) over the *enriched state*
-u^k = (s, a^1, ..., a^{k-1}) (Definition 2), and every Q^k learns by temporal differences from
-Q^j, j = 1 + (k mod n) (Eq. (7)).
+The first part of this file, between the two marker comments below, is all of MAN in the order of
+the paper's Section IV, and it is the code that ``man train`` runs: the targets of every reading, the
+loss of Eq. (8), the greedy and ε-greedy chains and the target updates exist there once. Saved alone
+as a file it runs a lesson. The second part makes it fast and safe: the stacked networks that compute
+the reference networks' functions in batched matmuls, the Atari CNN, action masks, the agent, the
+replay buffers, the trainer, the settings and ``train()``.
 
-The file has two parts. The first, between the lines BEGIN REFERENCE and END REFERENCE, is
-all of MAN in the order of Section IV, and runs on its own: pasted into an empty file it needs
-nothing but its imports (torch, numpy, the standard library).
-
-1. the factorisation and the enriched state (Definitions 1 and 2);
-2. the targets, as pure functions with the paper's equations (DQN, Double DQN, MAN, chain,
-   the ``branch`` ablation);
-3. tabular Multi-Action Q-learning (Section IV-A) and flat Q-learning;
-4. deep MAN (Section IV-B): plain networks, the greedy chain, the targets of every reading,
-   the loss of Eq. (8), the soft and the hard update of the target networks;
-5. the training loop of Algorithm 1, ``reference_train``.
-
-The second part, after END REFERENCE, is the engineering that makes it fast and safe: the
-stacked networks and the Atari CNN, the ``Agent`` (MAN, DQN, Double DQN and ``branch`` on one
-code path) and the ``Trainer`` (the same loop with checkpoints, evaluations and events), the
-replay buffers, action masks, memory checks, settings and presets, and ``train()``. Tests
-hold the agent to the reference part: outputs, gradients, the greedy chain, acting, every
-reading's targets with and without masks, the loss and one update.
-
-Equations are numbered as the paper prints them, with the label of its LaTeX source beside
-them: Eq. (6) ``q_update_final``, Eq. (7) ``update_final``, Eq. (8) the loss of Section IV-B.
-No printing, no files, no argument parsing: ``cli.py`` and ``harness/`` own those.
+No printing, no files, no argument parsing (but the lesson's own ``__main__``): ``cli.py`` and
+``harness/`` own those.
 """
 
 from __future__ import annotations
 
-# ============================================================ BEGIN REFERENCE: all of MAN =====
-# This block runs when pasted alone into an empty file (tested): it uses no name from below END
-# REFERENCE. Its imports are its own.
+# ====================================================================== BEGIN REFERENCE =====
+"""MAN: Multi-Action Networks learning (Wang, Bartsch, Barati Farimani), all of it, in the order of
+the paper's Section IV. Saved alone as reference.py, ``python reference.py`` runs a lesson.
 
+Formulas count from 1, as the paper does: sub-actions a^1..a^n with K^1..K^n values, networks Q^1..Q^n,
+and Q^k learns from Q^j, j = 1 + (k mod n). Code counts from 0: level 0 is Q^1, ``a[:, 0]`` is a^1.
+"""
+
+import collections
 import copy
 import math
 
+import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+TARGETS = ("paper", "code", "chain")  # the readings of Eq. (7): see reference_targets
+
+
+# -- 1. The enriched state (Definition 2) ------------------------------------------------------------
+
+
+def enrich(s, a, k, nvec):
+    """The enriched state of level k (from 0): s and one-hot codes of a^1..a^k, codes and not integers,
+    which a net would read as sizes. s: (B, D); a: a sequence of sub-actions, each (B,)."""
+    codes = [F.one_hot(a[i], K).to(s.dtype) for i, K in enumerate(nvec[:k])]
+    return torch.cat([s, *codes], dim=-1)
+
+
+# -- 2. The targets, from the values V^j = max_a Q^j(u^j, a) at s_{t+1} -----------------------------
+# r and terminated (D_t): (B,), or () for one tabular transition. Only D_t cuts the bootstrap: a time
+# limit bootstraps as usual (the authors' code takes it for the end).
+
+
+def next_level(n):
+    """j = 1 + (k mod n) for k = 1..n, counted from 0: [1, 2, ..., n - 1, 0]."""
+    return [(k + 1) % n for k in range(n)]
+
+
+def man_target(r, terminated, gamma, v_next):
+    """Eq. (7) for every level at once: y^k = r_t + γ (1 − D_t) V^j(u^j_{t+1}), j = 1 + (k mod n).
+    Which sub-actions u^j_{t+1} carries is the reading's choice. Numpy or torch: (..., n) -> (..., n)."""
+    j = next_level(v_next.shape[-1])
+    return r[..., None] + gamma * (1 - terminated[..., None]) * v_next[..., j]
+
+
+def chain_target(r, terminated, gamma, v_now, v1_next):
+    """Definition 3 taken literally: y^k = V^{k+1}(u^{k+1}_t) within the step for k < n, with no reward
+    and no discount; only y^n = r_t + γ (1 − D_t) V^1(s_{t+1}) bootstraps (Eq. (6)). This is Q-learning
+    on the sequence of sub-actions, with its guarantee. v_now[..., k]: V^k(u^k_t) (V^1 unused)."""
+    y = v_now[..., next_level(v_now.shape[-1])]  # a copy: v_now stays as it was
+    y[..., -1] = r + gamma * (1 - terminated) * v1_next
+    return y
+
+
+def dqn_target(r, terminated, gamma, q_next_target):
+    """DQN (Section III-A): y = r + γ (1 − D) max_a' Q(s', a'; θ⁻). (B, K) -> (B,)."""
+    return r + gamma * (1 - terminated) * q_next_target.max(dim=-1).values
+
+
+def double_q(q_online, q_target):
+    """Q(s, argmax_a Q(s, a; θ); θ⁻): the online net selects, the target net evaluates. (..., K) -> (...)."""
+    a_star = q_online.argmax(dim=-1, keepdim=True)
+    return q_target.gather(-1, a_star).squeeze(-1)
+
+
+def ddqn_target(r, terminated, gamma, q_next_online, q_next_target):
+    """Double DQN (Section III-B): y = r + γ (1 − D) Q(s', argmax_a' Q(s', a'; θ); θ⁻). (B, K) -> (B,)."""
+    return r + gamma * (1 - terminated) * double_q(q_next_online, q_next_target)
+
+
+def branch_target(r, terminated, gamma, v_next):
+    """Action Branching (Tavakoli et al. 2018), MAN without the enriched state: every head learns
+    towards y = r + γ (1 − D) mean_k V_k(s_{t+1}). (B, n) -> (B, n)."""
+    y = r + gamma * (1 - terminated) * v_next.mean(dim=-1)
+    return y[..., None].expand(v_next.shape)
+
+
+# -- 3. Tabular Multi-Action Q-learning (Section IV-A) ---------------------------------------------
+
+
+class TabularMAQ:
+    """One table per sub-action: Q^k[u^k] holds the values of a^k at u^k = (s, a^1, ..., a^{k-1}),
+    unseen rows 0. States are anything hashable; ties go to the lowest index."""
+
+    def __init__(self, sub_actions, alpha=0.1, gamma=0.99, epsilon=0.1, target="paper", seed=0):
+        if target not in TARGETS:
+            raise ValueError(f"target must be one of {', '.join(TARGETS)}, not {target!r}")
+        self.nvec = tuple(int(K) for K in sub_actions)
+        self.n = len(self.nvec)
+        self.alpha, self.gamma, self.epsilon, self.target = alpha, gamma, epsilon, target
+        self.rng = np.random.default_rng(seed)
+        self.tables = [{} for _ in self.nvec]  # Q^k: u^k -> the values of a^k
+
+    def key(self, state, prefix):
+        """The row of u^k = (state, *prefix), prefix the k - 1 earlier sub-actions."""
+        return state, tuple(prefix)
+
+    def q(self, state, prefix=()):
+        """Q^k(u^k, ·) at u^k = (state, *prefix), k = len(prefix) + 1."""
+        values = self.tables[len(prefix)].get(self.key(state, prefix))
+        return np.zeros(self.nvec[len(prefix)]) if values is None else values.copy()
+
+    def values(self, state, prefix):
+        """V^k(u^k) = max_a Q^k(u^k, a) for every k, u^k carrying prefix[:k - 1]: (n,)."""
+        return np.array([self.q(state, prefix[:k]).max() for k in range(self.n)])
+
+    def act(self, state, explore=True):
+        """a^1, ..., a^n one after another, each ε-greedy given the earlier ones."""
+        a = []
+        for K in self.nvec:
+            explored = explore and self.rng.random() < self.epsilon
+            a.append(int(self.rng.integers(K)) if explored else int(np.argmax(self.q(state, a))))
+        return tuple(a)
+
+    def targets(self, state, action, reward, next_state, terminated):
+        """The n targets y^k of one transition, from the tables as they are: (n,)."""
+        r, d = np.asarray(float(reward)), np.asarray(float(terminated))
+        if self.target == "chain":
+            return chain_target(r, d, self.gamma, self.values(state, action), self.q(next_state).max())
+        # paper: u^j_{t+1} carries the greedy chain at s_{t+1}; code: the transition's own a^{1:j-1}_t
+        prefix = self.act(next_state, explore=False) if self.target == "paper" else action
+        return man_target(r, d, self.gamma, self.values(next_state, prefix))
+
+    def update(self, state, action, reward, next_state, terminated):
+        """Eq. (7) for k = 1..n: Q^k(u^k_t, a^k_t) ← (1 − α) Q^k(u^k_t, a^k_t) + α y^k, with the y^k of
+        targets(), all computed before any table changes."""
+        action = tuple(int(a_k) for a_k in action)
+        y = self.targets(state, action, reward, next_state, terminated)
+        for k in range(self.n):
+            row = self.tables[k].setdefault(self.key(state, action[:k]), np.zeros(self.nvec[k]))  # Q^k(u^k_t, ·)
+            row[action[k]] += self.alpha * (y[k] - row[action[k]])
+
+
+# -- 4. The networks Q^1, ..., Q^n (Section IV-B) ---------------------------------------------------
+# What the algorithm asks of a network q, whose q.nvec are K^1..K^n:
+#   q.encode(s)          φ(s), computed once a batch of states and read by every level;
+#   q.level(k, phi, a)   Q^k(u^k, ·) at u^k = (φ(s), a^1, ..., a^{k-1}), a the earlier sub-actions: (B, K^k);
+#   q(s, a)              every level at once, u^k from a's own sub-actions: (n, B, max K), -inf past K^k;
+#   q.allowed(k, phi)    the actions a^k may take: all of them, unless an env forbids some (B, K^k) bool.
+
+
+def mlp(widths):
+    """Linear layers of these widths with a ReLU between each two."""
+    layers = []
+    for w_in, w_out in zip(widths[:-1], widths[1:]):
+        layers += [nn.Linear(w_in, w_out), nn.ReLU()]
+    return nn.Sequential(*layers[:-1])
+
+
+class ReferenceQNetworks(nn.Module):
+    """Q^1, ..., Q^n as n plain MLPs, Q^k(u^k, ·) = mlp_k(enrich(φ(s), a, k − 1)), φ the identity or,
+    with shared_torso=True, one hidden layer that every head reads (the paper's shared features)."""
+
+    def __init__(self, obs_dim, nvec, hidden, shared_torso=False):
+        super().__init__()
+        self.nvec = tuple(int(K) for K in nvec)
+        features = hidden[0] if shared_torso else obs_dim
+        self.torso = nn.Sequential(nn.Linear(obs_dim, features), nn.ReLU()) if shared_torso else nn.Identity()
+        widths = hidden[1:] if shared_torso else hidden
+        self.heads = nn.ModuleList(mlp([features + sum(self.nvec[:k]), *widths, K]) for k, K in enumerate(self.nvec))
+
+    def encode(self, s):
+        return self.torso(s)
+
+    def level(self, k, phi, a):
+        return self.heads[k](enrich(phi, a, k, self.nvec))
+
+    def allowed(self, k, phi):
+        return torch.ones((len(phi), self.nvec[k]), dtype=torch.bool)
+
+    def forward(self, s, a):
+        phi, a, width = self.encode(s), a.unbind(-1), max(self.nvec)
+        return torch.stack([F.pad(self.level(k, phi, a), (0, width - K), value=-math.inf)
+                            for k, K in enumerate(self.nvec)])
+
+
+# -- 5. Acting, the targets of Algorithm 1, the loss of Eq. (8), the target networks ----------------
+
+
+@torch.no_grad()
+def greedy_chain(q, s):
+    """Algorithm 1's A^k = argmax_a Q^k(u^k, a), k = 1..n, one after another: each A^k enters the
+    enriched state of the levels after it. s: a batch of states. Returns (B, n) long."""
+    phi, A = q.encode(s), []
+    for k in range(len(q.nvec)):
+        A.append(q.level(k, phi, A).argmax(dim=-1))
+    return torch.stack(A, dim=-1)
+
+
+@torch.no_grad()
+def epsilon_greedy_chain(q, s, epsilon, rng):
+    """Algorithm 1, lines 5-7, at one state (a batch of 1): each a^k ~ π^k(u^k) in turn, with probability
+    ε uniformly random among the allowed actions, else greedy; a random a^k enters the later enriched
+    states as a greedy one. Returns (n,) integers."""
+    phi, a = q.encode(s), []
+    for k in range(len(q.nvec)):
+        if rng.random() < epsilon:
+            allowed = q.allowed(k, phi)[0]  # (K^k,) bool
+            choices = np.flatnonzero(allowed.cpu().numpy())
+            a.append(torch.tensor([choices[rng.integers(len(choices))]], device=allowed.device))
+        else:
+            a.append(q.level(k, phi, a).argmax(dim=-1))
+    return torch.cat(a).cpu().numpy()
+
+
+def taken(q, a):
+    """The values of every level at the sub-actions a: (n, B, K), (B, n) -> (B, n)."""
+    return q.gather(-1, a.T[..., None]).squeeze(-1).T
+
+
+@torch.no_grad()
+def reference_man_target(q_online, q_target, r, s_next, terminated, gamma):
+    """Algorithm 1's y^k = r + γ (1 − D) Q^j(u^j_{t+1}, A^j; θ⁻_j) for every level: (B, n). The online
+    networks choose the greedy chain A at s_{t+1}, the target networks evaluate it."""
+    A = greedy_chain(q_online, s_next)
+    return man_target(r, terminated, gamma, taken(q_target(s_next, A), A))
+
+
+@torch.no_grad()
+def reference_targets(q_online, q_target, s, a, r, s_next, terminated, gamma, target="paper"):
+    """The targets y^k of every level, (B, n), by a reading of Eq. (7) or by a baseline's rule: paper
+    (Algorithm 1: u^j_{t+1} carries the greedy chain at s_{t+1}); code (the authors' code: u^j_{t+1} =
+    (s_{t+1}, a^{1:j-1}_t), the transition's own); chain (Definition 3 within the step, Eq. (6) across
+    it); dqn and ddqn (one flat head over the joint actions); branch (heads that see φ(s) alone, whose
+    greedy chain is each head's own argmax). Each value is Double DQN's: online selects, target evaluates."""
+    if target == "paper":
+        return reference_man_target(q_online, q_target, r, s_next, terminated, gamma)
+    if target == "branch":
+        A = greedy_chain(q_online, s_next)
+        return branch_target(r, terminated, gamma, taken(q_target(s_next, A), A))
+    if target == "dqn":
+        return dqn_target(r, terminated, gamma, q_target(s_next, a)[0])[:, None]
+    if target == "ddqn":
+        return ddqn_target(r, terminated, gamma, q_online(s_next, a)[0], q_target(s_next, a)[0])[:, None]
+    v_next = double_q(q_online(s_next, a), q_target(s_next, a)).T  # (B, n), u^j_{t+1} carrying a^{1:j-1}_t
+    if target == "code":
+        return man_target(r, terminated, gamma, v_next)
+    if target == "chain":  # V^1(s_{t+1}) reads no sub-action
+        return chain_target(r, terminated, gamma, double_q(q_online(s, a), q_target(s, a)).T, v_next[:, 0])
+    raise ValueError(f"target must be one of {', '.join(TARGETS)}, not {target!r}")
+
+
+def reference_loss(q_online, q_target, s, a, r, s_next, terminated, gamma, target="paper", loss="huber"):
+    """The loss of Section IV-B (Eq. (8)) for all n networks, L = Σ_k mean_B ℓ(y^k − Q^k(u^k_t, a^k_t)),
+    ℓ Huber's (huber) or the square (mse, as the paper writes it), y^k carrying no gradient. Heads that
+    share no parameters get the gradient of their own term, as Algorithm 1 accumulates Δ^k per k."""
+    y = reference_targets(q_online, q_target, s, a, r, s_next, terminated, gamma, target)  # (B, n)
+    q_taken = taken(q_online(s, a), a)  # (B, n): Q^k(u^k_t, a^k_t)
+    td_loss = F.smooth_l1_loss if loss == "huber" else F.mse_loss
+    return td_loss(q_taken, y, reduction="none").mean(dim=0).sum()
+
+
+@torch.no_grad()
+def soft_update(q_target, q_online, tau):
+    """θ⁻ ← τ θ + (1 − τ) θ⁻: the target networks trail the online ones (Section V-A: τ = 0.005)."""
+    for theta_target, theta in zip(q_target.parameters(), q_online.parameters()):
+        theta_target.lerp_(theta, tau)  # θ⁻ + τ (θ − θ⁻)
+
+
+@torch.no_grad()
+def hard_update(q_target, q_online):
+    """θ⁻ := θ, Algorithm 1's copy."""
+    q_target.load_state_dict(q_online.state_dict())
+
+
+def update_target(q_target, q_online, updates, tau, every=0):
+    """After gradient step number ``updates``: the copy every ``every`` steps, or if every is 0 the soft update."""
+    if every == 0:
+        soft_update(q_target, q_online, tau)
+    elif updates % every == 0:
+        hard_update(q_target, q_online)
+
+
+# -- 6. The loop of Algorithm 1, and a lesson --------------------------------------------------------
+
+
+def linear_schedule(step, start, end, duration):
+    """From start to end linearly over duration steps, then end."""
+    return end if duration == 0 else start + (end - start) * min(step / duration, 1.0)
+
+
+def reference_train(env, steps=10_000, hidden=(64, 64), lr=1e-3, gamma=0.99, tau=0.005, target_update_every=0,
+                    batch_size=32, buffer_size=50_000, learning_starts=500, eps_start=1.0, eps_end=0.1,
+                    eps_decay_steps=3_000, target="paper", loss="huber", seed=0):
+    """Deep MAN on a gymnasium env with a flat Box observation and a MultiDiscrete action: one update a
+    step after ``learning_starts`` random steps, ε then falling linearly to eps_end. Returns the online
+    networks and the learning curve, (step, return) of every training episode."""
+    space, obs_space = env.action_space, env.observation_space
+    if not (isinstance(space, gym.spaces.MultiDiscrete) and space.nvec.ndim == 1
+            and isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1):
+        raise ValueError(f"MAN here takes a flat Box observation and a flat MultiDiscrete action, not {obs_space} "
+                         f"and {space}")
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    q_online = ReferenceQNetworks(obs_space.shape[0], space.nvec, hidden)  # θ
+    q_target = copy.deepcopy(q_online).requires_grad_(False)  # θ⁻
+    optimizer = torch.optim.Adam(q_online.parameters(), lr=lr)
+    replay, curve, episode_return = collections.deque(maxlen=buffer_size), [], 0.0
+    s, _ = env.reset(seed=seed)
+    for t in range(steps):
+        epsilon = 1.0 if t < learning_starts else linear_schedule(t - learning_starts, eps_start, eps_end,
+                                                                  eps_decay_steps)
+        a = epsilon_greedy_chain(q_online, torch.as_tensor(s, dtype=torch.float32)[None], epsilon, rng)
+        s_next, r, terminated, truncated, _ = env.step(a + space.start)  # the env's own values of a^1..a^n
+        # s_next is s_{t+1} even at a time limit, which bootstraps; once full, the oldest goes
+        replay.append((s, a, r, s_next, terminated))
+        s, episode_return = s_next, episode_return + r
+        if terminated or truncated:
+            curve.append((t + 1, episode_return))
+            (s, _), episode_return = env.reset(), 0.0
+        if t >= learning_starts:
+            batch = [replay[i] for i in rng.integers(len(replay), size=batch_size)]
+            s_b, a_b, r_b, s_next_b, d_b = (torch.as_tensor(np.array(x), dtype=dtype) for x, dtype in zip(
+                zip(*batch), (torch.float32, torch.long, torch.float32, torch.float32, torch.float32)))
+            optimizer.zero_grad()
+            reference_loss(q_online, q_target, s_b, a_b, r_b, s_next_b, d_b, gamma, target, loss).backward()
+            optimizer.step()
+            update_target(q_target, q_online, t - learning_starts + 1, tau, target_update_every)
+    return q_online, curve
+
+
+class Grid(gym.Env):
+    """The lesson: a 7 × 7 grid, a random start, the goal in a corner. a^1 moves x and a^2 moves y,
+    each by −1, 0 or +1; −1 a step until the goal, at most 30 steps."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    action_space = gym.spaces.MultiDiscrete([3, 3], start=[-1, -1])
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.p, self.t = self.np_random.integers(0, 7, size=2), 0
+        return (self.p / 3 - 1).astype(np.float32), {}
+
+    def step(self, a):
+        self.p, self.t = np.clip(self.p + a, 0, 6), self.t + 1
+        at_goal = bool((self.p == 6).all())
+        return (self.p / 3 - 1).astype(np.float32), -1.0, at_goal, self.t == 30, {}
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(1)  # small networks: one thread is the fastest
+    _, curve = reference_train(Grid(), steps=6_000, eps_decay_steps=2_000)
+    print("steps   mean return of the episodes that ended")
+    for end in range(1_000, 6_001, 1_000):
+        returns = [ret for step, ret in curve if end - 1_000 < step <= end]
+        print(f"{end:5d}   {np.mean(returns):6.1f}")
+# ======================================================================== END REFERENCE =====
+
+
+import dataclasses
+import functools
+import os
+import pickle
+from dataclasses import dataclass, field
+from typing import Callable, NamedTuple
+
+__version__ = "0.1.0"
+# The format of Trainer.state_dict (checkpoint.pt). Bump it when the state's shape changes, and
+# when a run resumed from an older checkpoint would go on otherwise than it started (format 3:
+# the burn-in, whose ε schedule moved, and the Replayed envs), so that --resume refuses it.
+CHECKPOINT_FORMAT = 3
+
 AGENTS = ("man", "dqn", "ddqn", "branch")
-TARGETS = ("paper", "code", "chain")
 LOSSES = ("huber", "mse")
 EXPLORATIONS = ("sub", "joint")
 CHOICES = {"agent": AGENTS, "target": TARGETS, "loss": LOSSES, "explore": EXPLORATIONS}
@@ -58,17 +391,13 @@ def check_choice(name, value):
 
 
 # ---------------------------------------------------------------------------------------------
-# 1. The factorisation and the enriched state (Definitions 1 and 2)
+# The flat action of the baselines (Definition 1), and the tabular baselines
 # ---------------------------------------------------------------------------------------------
 
 
 def flat_index(a, nvec):
-    """Index of the joint action ``a = (a^1, ..., a^n)`` in the flat space ``A^1 x ... x A^n``.
-
-    Mixed radix, first sub-action most significant: ``index = ((a^1 K^2 + a^2) K^3 + a^3) ...``.
-    ``a``: (..., n) integers (numpy or torch). Returns (...) integers. DQN and Double DQN act
-    in this flat space of prod(K^k) actions; :func:`split_index` is its inverse.
-    """
+    """The index of the joint action a = (a^1, ..., a^n) among the prod(K^k) actions of the flat
+    baselines, a^1 the most significant digit. (..., n) integers, numpy or torch -> (...)."""
     index = 0
     for k, K in enumerate(nvec):
         index = index * K + a[..., k]
@@ -76,202 +405,39 @@ def flat_index(a, nvec):
 
 
 def split_index(index, nvec):
-    """Sub-actions ``(a^1, ..., a^n)`` of a flat index: the inverse of :func:`flat_index`.
-
-    ``index``: (...) integers (numpy). Returns (..., n) integers.
-    """
-    index = np.asarray(index)
-    digits = []
+    """The sub-actions of a flat index, the inverse of flat_index: (...) -> (..., n) numpy integers."""
+    index, digits = np.asarray(index), []
     for K in reversed(nvec):
         digits.append(index % K)
         index = index // K
     return np.stack(digits[::-1], axis=-1)
 
+class TabularQ:
+    """Flat tabular Q-learning over the prod(K^k) joint actions (flat_index order): the baseline.
+    It takes and gives sub-actions, as TabularMAQ does."""
 
-def enrich(s, a, k, nvec):
-    """The enriched state ``u^k = (s, a^1, ..., a^{k-1})`` (Definition 2 (4)) as a network input:
-    s followed by the one-hot codes of the k earlier sub-actions (k counted from 0).
-
-    One-hot codes, not the raw integers: the authors' code feeds them as -1/0/1 in training but
-    as 0/1/2 when acting, so its nets see two different inputs for one enriched state.
-    ``s``: (B, D) float; ``a``: (B, n) long, of which only ``a[:, :k]`` is read.
-    Returns (B, D + K^1 + ... + K^k).
-    """
-    codes = [F.one_hot(a[:, i], K).to(s.dtype) for i, K in enumerate(nvec[:k])]
-    return torch.cat([s, *codes], dim=-1)
-
-
-# ---------------------------------------------------------------------------------------------
-# 2. The targets
-# ---------------------------------------------------------------------------------------------
-# Every target is a pure function of torch tensors; ``man_target`` and ``chain_target`` take
-# numpy arrays too (the tabular agent's). ``r`` and ``terminated`` have the batch shape (B,)
-# (or () for one tabular transition); values have that shape plus one axis for the level k. Only ``terminated`` cuts the bootstrap: a time-limit truncation bootstraps as usual (easy
-# to overlook; the authors' code treats the time limit as terminal).
-
-def double_q(q_online, q_target):
-    """Double-DQN evaluation (van Hasselt et al. 2016): ``Q(s, argmax_a Q(s, a; θ); θ⁻)``.
-
-    The online network selects, the target network evaluates. (B, K), (B, K) -> (B,).
-    """
-    a_star = q_online.argmax(dim=-1, keepdim=True)  # (B, 1)
-    return q_target.gather(-1, a_star).squeeze(-1)  # (B,)
-
-
-def dqn_target(r, terminated, gamma, q_next_target):
-    r"""DQN target (Section III-A): :math:`y^{DQN} = r + \gamma \max_{a'} Q(s', a'; \theta^-)`.
-
-    ``q_next_target``: (B, K) target-network values at s'. Returns (B,).
-    """
-    return r + gamma * (1 - terminated) * q_next_target.max(dim=-1).values
-
-
-def ddqn_target(r, terminated, gamma, q_next_online, q_next_target):
-    r"""Double DQN target (Section III-B):
-    :math:`y^{DDQN} = r + \gamma Q(s', \arg\max_{a'} Q(s', a'; \theta); \theta^-)`.
-
-    ``q_next_online``, ``q_next_target``: (B, K) online and target values at s'. Returns (B,).
-    """
-    return r + gamma * (1 - terminated) * double_q(q_next_online, q_next_target)
-
-
-def next_level(n):
-    """``j = 1 + (k mod n)`` for k = 1..n, counted from 0: ``[1, 2, ..., n-1, 0]``."""
-    return [(k + 1) % n for k in range(n)]
-
-
-def man_target(r, terminated, gamma, v_next):
-    r"""The MAN target of every level k at once (Eq. (7) ``update_final``; the loss, Eq. (8)):
-
-    .. math::
-        y^k = r_t + \gamma (1 - D_t) \max_{a^j} Q^j(u^j_{t+1}, a^j), \qquad j = 1 + (k \bmod n)
-
-    ``v_next[..., j]`` is :math:`\max_{a^j} Q^j(u^j_{t+1}, a^j)` (its Double-DQN evaluation in
-    the deep agent). Which prefix :math:`a^{1:j-1}_{t+1}` stands in :math:`u^j_{t+1}` is what
-    separates the ``paper`` reading (the greedy chain at s_{t+1}, Algorithm 1) from the
-    ``code`` reading (the transition's own :math:`a^{1:j-1}_t`); the caller makes that choice.
-    ``v_next``: (..., n). Returns y: (..., n).
-    """
-    j = next_level(v_next.shape[-1])
-    # r_t + γ (1 − D_t) V^j(u^j_{t+1}), one column per level k
-    return r[..., None] + gamma * (1 - terminated[..., None]) * v_next[..., j]
-
-
-def chain_target(r, terminated, gamma, v_now, v1_next):
-    r"""Definition 3 taken literally (as in Sequential DQN, Metz et al. 2017):
-
-    .. math::
-        y^k &= \max_{a^{k+1}} Q^{k+1}(u^{k+1}_t, a^{k+1}) \qquad k < n \quad \text{(Definition 3)} \\
-        y^n &= r_t + \gamma (1 - D_t) \max_{a^1} Q^1(s_{t+1}, a^1) \quad \text{(Eq. (6))}
-
-    Levels k < n look at the same time step, with no reward and no discount; only Q^n
-    bootstraps (Eq. (6), ``q_update_final``). This is Q-learning on the sequentialised MDP, so it keeps Q-learning's
-    convergence guarantee (and the chain rule, Lemma 2, holds at its fixed point).
-    ``v_now[..., k]``: :math:`\max Q^k(u^k_t, \cdot)` with the transition's own prefix
-    :math:`a^{1:k-1}_t` (entry 0 is not used); ``v1_next``: :math:`\max Q^1(s_{t+1}, \cdot)`.
-    Returns y: (..., n).
-    """
-    # k < n: y^k = V^{k+1}(u^{k+1}_t); fancy indexing copies, so v_now is left untouched
-    y = v_now[..., next_level(v_now.shape[-1])]
-    # k = n: y^n = r_t + γ (1 − D_t) V^1(s_{t+1})
-    y[..., -1] = r + gamma * (1 - terminated) * v1_next
-    return y
-
-
-def branch_target(r, terminated, gamma, v_next):
-    r"""The Action Branching target (BDQ, Tavakoli et al. 2018, Eq. 6), one value for all
-    branches: the mean of the branches' Double-DQN values at s',
-
-    .. math::
-        y = r_t + \gamma (1 - D_t) \frac{1}{n} \sum_{d=1}^{n} Q_d(s_{t+1}, \arg\max_{a_d} Q_d(s_{t+1}, a_d; \theta); \theta^-)
-
-    The branches see s only, never the other sub-actions: this is MAN without the enriched
-    state. ``v_next``: (..., n). Returns y: (..., n), the same column n times.
-    """
-    y = r + gamma * (1 - terminated) * v_next.mean(dim=-1)
-    return y[..., None].expand(v_next.shape)
-
-
-# ---------------------------------------------------------------------------------------------
-# 3. Tabular Multi-Action Q-learning (Section IV-A)
-# ---------------------------------------------------------------------------------------------
-
-
-class TabularMAQ:
-    """Tabular Multi-Action Q-learning (Section IV-A, Eq. (7) ``update_final``).
-
-    One table per sub-action: ``Q^k[u^k]`` holds the values of ``a^k`` at the enriched state
-    ``u^k = (s, a^1, ..., a^{k-1})``; unseen entries are 0. ``sub_actions`` are the sizes
-    ``(K^1, ..., K^n)``; states may be anything hashable. ``target`` picks the reading of the
-    paper's target (``paper``, ``code`` or ``chain``; see :func:`man_target`,
-    :func:`chain_target`). Ties in the greedy choice go to the lowest index.
-    """
-
-    def __init__(self, sub_actions, alpha=0.1, gamma=0.99, epsilon=0.1, target="paper", seed=0):
-        check_choice("target", target)
+    def __init__(self, sub_actions, alpha=0.1, gamma=0.99, epsilon=0.1, seed=0):
         self.nvec = tuple(int(K) for K in sub_actions)
-        self.n = len(self.nvec)
-        self.alpha, self.gamma, self.epsilon, self.target = alpha, gamma, epsilon, target
+        self.K = math.prod(self.nvec)
+        self.alpha, self.gamma, self.epsilon = alpha, gamma, epsilon
         self.rng = np.random.default_rng(seed)
-        self.tables = [{} for _ in range(self.n)]  # Q^k: (s, a^{1:k-1}) -> values over A^k
+        self.table = {}  # s -> the values of the joint actions
 
-    def key(self, state, prefix):
-        """The row of ``Q^{len(prefix)+1}``: the enriched state ``u = (state, *prefix)``."""
-        return state, tuple(prefix)
+    def q(self, state):
+        values = self.table.get(state)
+        return np.zeros(self.K) if values is None else values.copy()
 
-    def q(self, state, prefix=()) -> np.ndarray:
-        """Values of ``Q^{len(prefix)+1}(u, ·)`` at ``u = (state, *prefix)``; zeros where unseen."""
-        k = len(prefix)
-        values = self.tables[k].get(self.key(state, prefix))
-        return np.zeros(self.nvec[k]) if values is None else values.copy()
+    def act(self, state, explore=True):
+        explored = explore and self.rng.random() < self.epsilon
+        index = int(self.rng.integers(self.K)) if explored else int(np.argmax(self.q(state)))
+        return tuple(int(a_k) for a_k in split_index(index, self.nvec))
 
-    def act(self, state, explore=True) -> tuple[int, ...]:
-        """Choose ``a^1, ..., a^n`` one after another, ε-greedily per sub-action."""
-        a = []
-        for k in range(self.n):
-            if explore and self.rng.random() < self.epsilon:
-                a.append(int(self.rng.integers(self.nvec[k])))
-            else:
-                a.append(int(np.argmax(self.q(state, a))))
-        return tuple(a)
-
-    def values(self, state, prefix) -> np.ndarray:
-        """``v[k] = max_a Q^k((state, prefix[:k]), a)`` for every level k: (n,)."""
-        return np.array([self.q(state, prefix[:k]).max() for k in range(self.n)])
-
-    def targets(self, state, action, reward, next_state, terminated) -> np.ndarray:
-        """The n targets ``y^k`` of one transition, from the tables as they are now: (n,).
-
-        ``y^k = r_t + γ (1 − D_t) max_{a^j} Q^j(u^j_{t+1}, a^j)``, j = 1 + (k mod n) (Eq. (7));
-        the readings differ in the prefix that ``u^j_{t+1}`` carries (``chain``: Definition 3
-        within the step, :func:`chain_target`)."""
-        r, d = float(reward), float(terminated)
-        if self.target == "chain":
-            return chain_target(np.asarray(r), np.asarray(d), self.gamma, self.values(state, action),
-                                self.q(next_state).max())
-        if self.target == "paper":  # u^j_{t+1} carries the greedy chain A^{1:j-1} at s_{t+1}
-            prefix = self.act(next_state, explore=False)
-        else:  # "code": u^j_{t+1} carries the transition's own a^{1:j-1}_t
-            prefix = action
-        y = np.zeros(self.n)
-        for k in range(self.n):
-            j = (k + 1) % self.n  # j = 1 + (k mod n), counted from 0
-            y[k] = r + self.gamma * (1 - d) * self.q(next_state, prefix[:j]).max()  # max_{a^j} Q^j(u^j_{t+1}, a^j)
-        return y
-
-    def update(self, state, action, reward, next_state, terminated) -> None:
-        """Eq. (7) ``update_final`` for k = 1..n, with j = 1 + (k mod n):
-
-            Q^k(u^k_t, a^k_t) := (1 − α) Q^k(u^k_t, a^k_t) + α [r_t + γ max_{a^j} Q^j(u^j_{t+1}, a^j)]
-
-        written ``Q^k += α [y^k − Q^k]``, the bracket being :meth:`targets`' y^k. All n
-        targets are computed before any table changes.
-        """
-        action = tuple(int(a_k) for a_k in action)
-        y = self.targets(state, action, reward, next_state, terminated)
-        for k in range(self.n):
-            Q_k = self.tables[k].setdefault(self.key(state, action[:k]), np.zeros(self.nvec[k]))  # row u^k_t
-            Q_k[action[k]] += self.alpha * (y[k] - Q_k[action[k]])
+    def update(self, state, action, reward, next_state, terminated):
+        """Q(s, a) ← Q(s, a) + α [r + γ (1 − D) max_a' Q(s', a') − Q(s, a)]."""
+        index = int(flat_index(np.asarray(action), self.nvec))
+        y = float(reward) + self.gamma * (1 - float(terminated)) * self.q(next_state).max()
+        row = self.table.setdefault(state, np.zeros(self.K))
+        row[index] += self.alpha * (y - row[index])
 
 
 class TabularBranch(TabularMAQ):
@@ -290,454 +456,323 @@ class TabularBranch(TabularMAQ):
         return state  # not u^k: the earlier sub-actions are not seen
 
     def targets(self, state, action, reward, next_state, terminated) -> np.ndarray:
-        r, d = torch.tensor(float(reward), dtype=torch.float64), torch.tensor(float(terminated), dtype=torch.float64)
+        r, d = (torch.tensor(float(x), dtype=torch.float64) for x in (reward, terminated))
         v_next = torch.as_tensor(self.values(next_state, action))  # max_a Q_k(s', a); the prefix only picks k
         return branch_target(r, d, self.gamma, v_next).numpy()
 
 
-class TabularQ:
-    """Flat tabular Q-learning (Watkins) over the joint action ``A^1 x ... x A^n``: the baseline.
-
-    One table ``Q[s]`` over the ``prod(K^k)`` joint actions in :func:`flat_index` order; unseen
-    entries are 0, ties in the greedy choice go to the lowest index. It takes and returns
-    sub-action tuples, as :class:`TabularMAQ` does.
-    """
-
-    def __init__(self, sub_actions, alpha=0.1, gamma=0.99, epsilon=0.1, seed=0):
-        self.nvec = tuple(int(K) for K in sub_actions)
-        self.K = math.prod(self.nvec)
-        self.alpha, self.gamma, self.epsilon = alpha, gamma, epsilon
-        self.rng = np.random.default_rng(seed)
-        self.table = {}  # s -> values over the joint actions
-
-    def q(self, state) -> np.ndarray:
-        """Values of ``Q(state, ·)`` over the flat index; zeros where unseen."""
-        values = self.table.get(state)
-        return np.zeros(self.K) if values is None else values.copy()
-
-    def act(self, state, explore=True) -> tuple[int, ...]:
-        """ε-greedy over the joint actions."""
-        if explore and self.rng.random() < self.epsilon:
-            index = int(self.rng.integers(self.K))
-        else:
-            index = int(np.argmax(self.q(state)))
-        return tuple(int(a_k) for a_k in split_index(index, self.nvec))
-
-    def update(self, state, action, reward, next_state, terminated) -> None:
-        """``Q(s, a) += α [r + γ (1 − D) max_a' Q(s', a') − Q(s, a)]``."""
-        index = int(flat_index(np.asarray(action), self.nvec))
-        y = float(reward) + self.gamma * (1 - float(terminated)) * self.q(next_state).max()
-        Q = self.table.setdefault(state, np.zeros(self.K))
-        Q[index] += self.alpha * (y - Q[index])
-
-
 # ---------------------------------------------------------------------------------------------
-# 4. Deep MAN (Section IV-B, Algorithm 1): the networks, the greedy chain, the targets, the
-#    loss and the target networks' update
+# Action masks: they ride with the state, and the networks value the invalid actions -inf
 # ---------------------------------------------------------------------------------------------
 
 
-def mlp(widths):
-    """Linear layers of these widths with a ReLU between each two: one plain head."""
-    layers = []
-    for w_in, w_out in zip(widths[:-1], widths[1:]):
-        layers += [nn.Linear(w_in, w_out), nn.ReLU()]
-    return nn.Sequential(*layers[:-1])  # no ReLU after the output layer
+class Masked(NamedTuple):
+    """A batch of states with the valid actions of each head (:meth:`Agent.valid`). The networks
+    value the others -inf, so that no max, argmax or random choice of the reference block takes
+    them: an env's mask needs no argument of the algorithm."""
+
+    s: torch.Tensor  # (B, *obs_shape)
+    valid: torch.Tensor  # (n, B, max K) bool
 
 
-class ReferenceQNetworks(nn.Module):
-    """``Q^1, ..., Q^n`` as n plain MLPs, ``Q^k(u^k, ·) = mlp^k(enrich(φ(s), a, k))``: the
-    networks to read, for flat observations. ``φ`` is the identity, or with
-    ``shared_torso=True`` one hidden layer (ReLU) that every head shares (the shared feature
-    module of the paper's conclusion). The agent of the engineering part runs
-    :class:`QNetworks`, which computes exactly these functions with all n heads in one batched
-    call (tested equal: outputs, gradients, the greedy chain, the targets, the loss, an update).
+class Features:
+    """What :meth:`QNetworks.encode` gives: ``φ^k(s)`` of every level (n, B, F), the state's
+    valid actions (None: all are), and for the chains the enriched state ``u`` built so far and
+    the sub-actions it codes."""
+
+    def __init__(self, phi, valid):
+        self.phi, self.valid, self.u, self.coded = phi, valid, None, []
+
+
+def env_mask(info) -> np.ndarray | None:
+    """``info["action_mask"]`` (one int8 array per sub-action, the format of
+    ``MultiDiscrete.sample(mask=...)``) as one bool vector (K^1 + ... + K^n), or None."""
+    mask = info.get("action_mask")
+    return None if mask is None else np.concatenate(mask).astype(bool)
+
+
+def joint_mask(masks):
+    """Valid joint actions from per-sub-action masks: ``a`` is valid when every ``a^k`` is.
+
+    ``masks``: n tensors (B, K^k) bool. Returns (B, prod K^k) bool, in :func:`flat_index` order.
+    """
+    joint = masks[0]
+    for mask_k in masks[1:]:
+        joint = (joint[:, :, None] & mask_k[:, None, :]).flatten(1)  # (B, K^1...K^k)
+    return joint
+
+
+def masked(q, valid):
+    """``q`` where ``valid`` allows, -inf elsewhere (None: every action is valid). ``valid`` may be
+    wider than ``q`` (the padding of heads with fewer than max K outputs): its first columns count."""
+    return q if valid is None else q.masked_fill(~valid[..., : q.shape[-1]], -math.inf)
+
+
+# ---------------------------------------------------------------------------------------------
+# The networks that run: stacked heads, the Nature CNN torsos
+# ---------------------------------------------------------------------------------------------
+
+
+class NatureCNN(nn.Module):
+    """The convolutional torso of the Nature DQN (Mnih et al. 2015): 32 filters 8×8 stride 4,
+    64 4×4 stride 2, 64 3×3 stride 1, ReLU, on uint8 frames scaled to [0, 1].
+    (B, C, 84, 84) uint8 -> (copies, B, 3136).
+
+    ``copies`` independent torsos (one per sub-action, as the paper's Atari networks, §V-C) run
+    as one grouped convolution per layer, for the reason :class:`QNetworks` stacks its weights:
+    group g sees all C frames with filters of its own, which is exactly a separate CNN (tested);
+    PyTorch's default initialisation of a grouped convolution is that of each group alone.
     """
 
-    def __init__(self, obs_dim, nvec, hidden, shared_torso=False):
+    def __init__(self, frames_shape, copies=1):
         super().__init__()
-        self.nvec = tuple(int(K) for K in nvec)
-        if shared_torso:
-            self.torso, features, hidden = nn.Sequential(nn.Linear(obs_dim, hidden[0]), nn.ReLU()), hidden[0], hidden[1:]
-        else:
-            self.torso, features = nn.Identity(), obs_dim
-        self.heads = nn.ModuleList(mlp([features + sum(self.nvec[:k]), *hidden, K]) for k, K in enumerate(self.nvec))
+        channels = frames_shape[0]
+        self.copies = copies
+        self.convs = nn.ModuleList([
+            nn.Conv2d(channels * copies, 32 * copies, 8, stride=4, groups=copies),
+            nn.Conv2d(32 * copies, 64 * copies, 4, stride=2, groups=copies),
+            nn.Conv2d(64 * copies, 64 * copies, 3, stride=1, groups=copies),
+        ])
+        with torch.no_grad():
+            self.features = self(torch.zeros((1, *frames_shape), dtype=torch.uint8)).shape[-1]
 
-    def forward(self, k, s, a):
-        """``Q^k(u^k, ·)``, u^k = (φ(s), a^1..a^{k-1}), k counted from 0: (B, D), (B, n) -> (B, K^k)."""
-        return self.heads[k](enrich(self.torso(s), a, k, self.nvec))
-
-
-def masked_values(q, valid_k):
-    """``q`` where ``valid_k`` allows, -inf elsewhere, so that no max or argmax picks an
-    invalid action (an env's action mask); ``valid_k`` None: every action is valid."""
-    return q if valid_k is None else q.masked_fill(~valid_k, -math.inf)
-
-
-@torch.no_grad()
-def greedy_chain(q, s, valid=None):
-    """The greedy chain ``A^k = argmax_a Q^k((s, A^1, ..., A^{k-1}), a)``, k = 1..n, one
-    sub-action after another (Algorithm 1's argmax line). ``q``: :class:`ReferenceQNetworks`;
-    ``s``: (B, D); ``valid``: None, or per level k the valid actions, (B, K^k) bool.
-    Returns (B, n) long. (The agent's fast twin: :meth:`Agent.chain`.)"""
-    A = torch.zeros((s.shape[0], len(q.nvec)), dtype=torch.long, device=s.device)
-    for k in range(len(q.nvec)):
-        # u^k reads A^1..A^{k-1} only
-        A[:, k] = masked_values(q(k, s, A), None if valid is None else valid[k]).argmax(dim=-1)
-    return A
+    def forward(self, frames):
+        x = frames.float() / 255.0  # (B, C, H, W) in [0, 1]
+        if self.copies > 1:
+            x = x.repeat(1, self.copies, 1, 1)  # (B, copies C, H, W): every group sees all C frames
+        for conv in self.convs:
+            x = torch.relu(conv(x))
+        return x.reshape(x.shape[0], self.copies, -1).transpose(0, 1)  # (copies, B, 64·7·7)
 
 
-def double_q_level(q_online, q_target, k, s, prefix, valid_k=None):
-    """``Q^k(u^k, argmax_a Q^k(u^k, a; θ); θ⁻)`` at ``u^k = (s, prefix[:, :k])``: level k's
-    value, the online net selecting (over the valid actions), the target net evaluating. (B,)"""
-    return double_q(masked_values(q_online(k, s, prefix), valid_k), q_target(k, s, prefix))
+class MLPTorso(nn.Module):
+    """One hidden layer (ReLU) shared by all heads, for flat observations: (B, D) -> (1, B, F)."""
+
+    def __init__(self, obs_dim, width):
+        super().__init__()
+        self.linear, self.features = nn.Linear(obs_dim, width), width
+
+    def forward(self, s):
+        return torch.relu(self.linear(s.float()))[None]
 
 
-@torch.no_grad()
-def reference_man_target(q_online, q_target, r, s_next, terminated, gamma, valid_next=None):
-    """Algorithm 1's target line for every level k, the ``paper`` reading:
-    ``y^k = r + γ (1 − D) Q^j(u^j_{t+1}, A^j_next; θ⁻)``, j = 1 + (k mod n), where the online
-    nets choose the greedy chain ``A_next`` at s_{t+1} and the target nets evaluate it.
-    Returns (B, n). (The agent's fast twin: :meth:`Agent.targets`.)"""
-    A_next = greedy_chain(q_online, s_next, valid_next)  # (B, n): the online nets select
-    v_next = torch.stack([q_target(j, s_next, A_next).gather(-1, A_next[:, j, None]).squeeze(-1)
-                          for j in range(len(q_target.nvec))], dim=-1)  # (B, n): the target nets evaluate
-    return man_target(r, terminated, gamma, v_next)  # r + γ (1 − D) v_next[:, j]
+class QNetworks(nn.Module):
+    """``Q^1, ..., Q^n`` as the agent runs them: the network interface of the reference block
+    (``encode``, ``level``, and every level at once by calling it), the functions of
+    :class:`ReferenceQNetworks`, in batched matmuls. Network k maps the enriched state ``u^k``
+    to ``K^k`` values; DQN and Double DQN use it with n = 1 and ``K^1 = prod(K^k)``.
 
+    A network is a torso ``φ^k`` and an MLP head (ReLU): ``Q^k(u^k) = head^k(φ^k(s), a^{1:k-1})``.
+    For a flat observation the torso is the identity (the maze, the stacking task); for a
+    (C, H, W) stack of frames it is the Nature CNN (:class:`NatureCNN`), one per sub-action as
+    in the paper. With ``shared_torso=True`` all heads share one torso (the shared feature
+    module of the paper's conclusion; same loss, fewer parameters): one Nature CNN for frames,
+    or, for a flat observation, the first hidden layer (:class:`MLPTorso`). With
+    ``enriched=False`` head k sees ``φ(s)`` only, never ``a^{1:k-1}`` (the ``branch`` agent).
 
-@torch.no_grad()
-def reference_targets(q_online, q_target, s, a, r, s_next, terminated, gamma, target="paper", valid=None,
-                      valid_next=None):
-    """``y^k`` of every level under each reading of the target (``TARGETS``): (B, n).
-
-    - ``paper``: :func:`reference_man_target`, the greedy chain at s_{t+1};
-    - ``code``: Eq. (7) with the transition's own prefix, ``u^j_{t+1} = (s_{t+1}, a^{1:j-1}_t)``;
-    - ``chain``: Definition 3 within the step and Eq. (6) across it (:func:`chain_target`).
-
-    Each level's value is evaluated Double-DQN style (:func:`double_q_level`). ``valid``,
-    ``valid_next``: per level, the valid actions at s and at s_{t+1} (or None)."""
-    check_choice("target", target)
-    n = len(q_online.nvec)
-    level = lambda mask, k: None if mask is None else mask[k]  # noqa: E731
-    if target == "paper":
-        return reference_man_target(q_online, q_target, r, s_next, terminated, gamma, valid_next)
-    v_next = torch.stack([double_q_level(q_online, q_target, j, s_next, a, level(valid_next, j)) for j in range(n)], dim=-1)
-    if target == "code":
-        return man_target(r, terminated, gamma, v_next)  # u^j_{t+1} = (s_{t+1}, a^{1:j-1}_t)
-    v_now = torch.stack([double_q_level(q_online, q_target, k, s, a, level(valid, k)) for k in range(n)], dim=-1)
-    return chain_target(r, terminated, gamma, v_now, v_next[:, 0])  # v_next[:, 0]: V^1(s_{t+1}), no prefix
-
-
-def reference_loss(q_online, q_target, s, a, r, s_next, terminated, gamma, target="paper", loss="huber",
-                   valid=None, valid_next=None):
-    r"""The loss of Section IV-B (Eq. (8)) for all n networks at once:
-
-    .. math:: L = \sum_k \mathbb{E}_B\left[\ell\left(y^k - Q^k(u^k_t, a^k_t; \theta^k)\right)\right]
-
-    ``ℓ`` the square (``mse``, the paper's) or Huber's (``huber``); the targets ``y^k`` of the
-    reading ``target`` carry no gradient. Heads that share no parameters get each the gradient
-    of its own term (Algorithm 1 accumulates Δ^k per k); a shared torso gets the sum of all n.
+    Why the head weights are stacked: on a CPU, small matmuls cost little next to the fixed
+    cost of each torch call, so n separate MLPs are n times slower than they need be. Each
+    layer holds the weights of all n heads as one (n, in, out) tensor and evaluates them with
+    one batched matmul. The math is exactly that of n separate ``nn.Linear`` stacks: every
+    input ``u^k`` is zero-padded to one common width (``F + K^1 + ... + K^{n-1}``, F features),
+    head k's weights for the padding are zero and, fed only zeros, get zero gradients; outputs
+    past ``K^k`` are padding too and read as -inf. Each head starts as PyTorch's default
+    ``nn.Linear`` initialisation for its own true width. The functions are those of
+    :class:`ReferenceQNetworks` (tested).
     """
-    check_choice("loss", loss)
-    y = reference_targets(q_online, q_target, s, a, r, s_next, terminated, gamma, target, valid, valid_next)  # (B, n)
-    q_taken = torch.stack([q_online(k, s, a).gather(-1, a[:, k, None]).squeeze(-1)
-                           for k in range(len(q_online.nvec))], dim=-1)  # (B, n): Q^k(u^k_t, a^k_t)
-    td_loss = F.smooth_l1_loss if loss == "huber" else F.mse_loss
-    return td_loss(q_taken, y, reduction="none").mean(dim=0).sum()  # the mean over B, the sum over k
 
-
-@torch.no_grad()
-def soft_update(q_target, q_online, tau):
-    """θ⁻ ← τ θ + (1 − τ) θ⁻, after every update (the paper's τ 0.005)."""
-    for theta_target, theta in zip(q_target.parameters(), q_online.parameters()):
-        theta_target.lerp_(theta, tau)  # θ⁻ + τ (θ − θ⁻)
-
-
-@torch.no_grad()
-def hard_update(q_target, q_online):
-    """θ⁻ ← θ: the target networks become a copy (DQN's, every C updates)."""
-    q_target.load_state_dict(q_online.state_dict())
-
-
-# ---------------------------------------------------------------------------------------------
-# 5. The training loop (Algorithm 1)
-# ---------------------------------------------------------------------------------------------
-
-
-def linear_schedule(step, start, end, duration):
-    """ε decays linearly from ``start`` to ``end`` over ``duration`` steps, then stays."""
-    if duration == 0:
-        return end
-    return start + (end - start) * min(step / duration, 1.0)
-
-
-@torch.no_grad()
-def epsilon_greedy_chain(q, s, epsilon, rng):
-    """Algorithm 1, lines 5-7: ``a^1, ..., a^n`` one after another, each with probability ε
-    uniformly random and otherwise ``argmax Q^k(u^k, ·)``. A random ``a^k`` enters the enriched
-    state of every later level like a greedy one. ``s``: (D,). Returns (n,) numpy integers."""
-    a = torch.zeros((1, len(q.nvec)), dtype=torch.long)
-    for k, K in enumerate(q.nvec):
-        a[0, k] = int(rng.integers(K)) if rng.random() < epsilon else q(k, s[None], a).argmax(dim=-1)[0]
-    return a[0].numpy()
-
-
-def reference_train(env, steps=10_000, hidden=(64, 64), lr=1e-3, gamma=0.99, tau=0.005, batch_size=32,
-                    buffer_size=50_000, learning_starts=500, eps_start=1.0, eps_end=0.1, eps_decay_steps=3_000,
-                    target="paper", loss="huber", seed=0):
-    """Deep MAN on any gymnasium env with a flat Box observation and a MultiDiscrete action:
-    Algorithm 1 with the reference networks, a plain replay memory and the soft target update.
-    The first ``learning_starts`` steps act uniformly at random; then ε falls linearly from
-    ``eps_start`` to ``eps_end`` over ``eps_decay_steps`` steps. Returns the online networks.
-    (The engineering part's :class:`Trainer` is the same loop, fast, with checkpoints.)"""
-    torch.manual_seed(seed)
-    rng = np.random.default_rng(seed)
-    nvec = [int(K) for K in env.action_space.nvec]
-    q_online = ReferenceQNetworks(env.observation_space.shape[0], nvec, hidden)  # θ^1..θ^n
-    q_target = copy.deepcopy(q_online).requires_grad_(False)  # θ⁻
-    optimizer = torch.optim.Adam(q_online.parameters(), lr=lr)
-    replay, oldest = [], 0  # (s, a, r, s', D); once full, each new one replaces the oldest
-    s, _ = env.reset(seed=seed)
-    for t in range(steps):
-        epsilon = 1.0 if t < learning_starts else linear_schedule(t - learning_starts, eps_start, eps_end, eps_decay_steps)
-        a = epsilon_greedy_chain(q_online, torch.as_tensor(s, dtype=torch.float32), epsilon, rng)
-        s_next, r, terminated, truncated, _ = env.step(a)
-        # s_next is the true s_{t+1} even at a time limit, which bootstraps: only D_t cuts
-        if len(replay) < buffer_size:
-            replay.append((s, a, r, s_next, terminated))
+    def __init__(self, obs_dim, nvec, hidden, shared_torso=False, enriched=True):
+        super().__init__()
+        # obs_dim: the length of a flat observation, or the (C, H, W) shape of frames
+        obs_shape = (int(obs_dim),) if np.ndim(obs_dim) == 0 else tuple(int(d) for d in obs_dim)
+        self.obs_shape, self.nvec, self.n = obs_shape, tuple(nvec), len(nvec)
+        self.enriched = enriched
+        if len(obs_shape) > 1:
+            self.torso = NatureCNN(obs_shape, copies=1 if shared_torso else self.n)
+        elif shared_torso:
+            self.torso, hidden = MLPTorso(obs_shape[0], hidden[0]), hidden[1:]
         else:
-            replay[oldest], oldest = (s, a, r, s_next, terminated), (oldest + 1) % buffer_size
-        s = env.reset()[0] if terminated or truncated else s_next
-        if t >= learning_starts:
-            batch = [replay[i] for i in rng.integers(len(replay), size=batch_size)]
-            s_b, a_b, r_b, s_next_b, d_b = (torch.as_tensor(np.array(x), dtype=dtype) for x, dtype in zip(
-                zip(*batch), (torch.float32, torch.long, torch.float32, torch.float32, torch.float32)))
-            loss_t = reference_loss(q_online, q_target, s_b, a_b, r_b, s_next_b, d_b, gamma, target, loss)  # Eq. (8)
-            optimizer.zero_grad()
-            loss_t.backward()
-            optimizer.step()
-            soft_update(q_target, q_online, tau)
-    return q_online
+            self.torso = None  # φ(s) = s
+        self.features = obs_shape[0] if self.torso is None else self.torso.features
+        # the one-hot code of a^k starts at offsets[k]; without enrichment there are no codes
+        self.offsets = [self.features + (sum(self.nvec[:k]) if enriched else 0) for k in range(self.n)]
+        self.width = self.offsets[-1]  # φ(s) and the one-hot codes of a^1..a^{n-1}
+        widths = [self.width, *hidden, max(self.nvec)]
+        self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
+        for layer, (w_in, w_out) in enumerate(zip(widths[:-1], widths[1:])):
+            weight, bias = torch.zeros(self.n, w_in, w_out), torch.zeros(self.n, 1, w_out)
+            for k in range(self.n):
+                true_in = self.offsets[k] if layer == 0 else w_in  # u^k is this wide
+                true_out = self.nvec[k] if layer == len(widths) - 2 else w_out
+                linear = nn.Linear(true_in, true_out)
+                weight[k, :true_in, :true_out] = linear.weight.detach().T
+                bias[k, 0, :true_out] = linear.bias.detach()
+            self.weights.append(nn.Parameter(weight))
+            self.biases.append(nn.Parameter(bias))
+        code_mask = torch.zeros(self.n, self.width - self.features)  # row k: the codes that u^k holds
+        valid = torch.zeros(self.n, max(self.nvec), dtype=torch.bool)  # row k: the K^k outputs
+        for k in range(self.n):
+            code_mask[k, : self.offsets[k] - self.features] = 1.0
+            valid[k, : self.nvec[k]] = True
+        self.register_buffer("code_offsets", torch.tensor(self.offsets[:-1]) - self.features, persistent=False)
+        self.register_buffer("code_mask", code_mask)
+        self.register_buffer("valid", valid)
+        self.padded = min(self.nvec) < max(self.nvec)  # a head with fewer outputs than the widest
 
+    def layers(self):
+        """The (weight, bias) of each layer. Read from the ParameterLists' own dicts: indexing
+        or iterating a ParameterList costs some microseconds a layer, as much as the layer's
+        matmul in a batch-1 head, and acting evaluates one head after another."""
+        return list(zip(self.weights._parameters.values(), self.biases._parameters.values()))
 
-# ============================================================== END REFERENCE ================
+    def encode(self, s) -> Features:
+        """``φ^k(s)`` of every level and the valid actions of a :class:`Masked` state."""
+        s, valid = (s.s, s.valid) if isinstance(s, Masked) else (s, None)
+        phi = s.float()[None] if self.torso is None else self.torso(s)  # (1 or n, B, F)
+        return Features(phi.expand(self.n, -1, -1), valid)  # a view, not n copies, where φ is shared
 
-import os
-import pickle
-from dataclasses import dataclass, field
-from typing import Callable, NamedTuple
+    def enrich(self, phi, a):
+        """``u^k = (φ^k(s), a^1, ..., a^{k-1})`` for every k at once, zero-padded to one width:
+        :func:`enrich` of each level, stacked. ``phi``: (n, B, F); ``a``: (B, n). Returns (n, B, width)."""
+        if not self.enriched:
+            return phi  # u^k = φ(s)
+        codes = torch.zeros((phi.shape[1], self.width - self.features), dtype=phi.dtype, device=phi.device)
+        codes.scatter_(1, a[:, :-1] + self.code_offsets, 1.0)  # (B, codes): a^{1:n-1}
+        codes = codes[None] * self.code_mask[:, None, :]  # (n, B, codes): u^k keeps a^{1:k-1} only
+        return torch.cat([phi, codes], dim=-1)
 
-import gymnasium as gym
+    def forward(self, s, a):
+        """``Q^k(u^k, ·)`` of every level at once, u^k from ``a``'s own sub-actions: one batched
+        matmul a layer. (B, *obs_shape) or :class:`Masked`, (B, n) -> (n, B, max K), -inf past K^k."""
+        features = self.encode(s)
+        valid = features.valid
+        h, layers = self.enrich(features.phi, a), self.layers()
+        for layer, (weight, bias) in enumerate(layers):
+            h = torch.baddbmm(bias, h, weight)  # (n, B, out): n matmuls in one call
+            if layer < len(layers) - 1:
+                h = torch.relu(h)
+        # the padding past K^k; where there is none, not a pass over every output for nothing
+        # (a sixth of a DQN update on HalfCheetah's 15,625 outputs)
+        h = h.masked_fill(~self.valid[:, None, :], -math.inf) if self.padded else h
+        return masked(h, valid)
 
-__version__ = "0.1.0"
-# The format of Trainer.state_dict (checkpoint.pt). Bump it when the state's shape changes, and
-# when a run resumed from an older checkpoint would go on otherwise than it started (format 3:
-# the burn-in, whose ε schedule moved, and the Replayed envs), so that --resume refuses it.
-CHECKPOINT_FORMAT = 3
+    def allowed(self, k, features: Features):
+        """The valid actions of head k+1: (B, K^{k+1}) bool, all of them but where a mask forbids some."""
+        if features.valid is None:
+            return torch.ones((features.phi.shape[1], self.nvec[k]), dtype=torch.bool, device=features.phi.device)
+        return features.valid[k, :, : self.nvec[k]]
 
-
-# =============================================================================================
-# Engineering, not in the paper: speed, the agent and the trainer, Atari, masks, memory,
-# settings, events, train()
-# =============================================================================================
+    def level(self, k, features: Features, a):
+        """``Q^{k+1}(u^{k+1}, ·)`` of one head, for the chains: (B, K^{k+1}). ``features``: what
+        :meth:`encode` gave; ``a``: the sub-actions a^1..a^k chosen so far, each (B,). A chain
+        calls the levels in turn, each with one sub-action more: ``features.u`` keeps the enriched
+        state between the calls, and each call writes only the codes it has not seen."""
+        f = features
+        if f.u is None or len(f.coded) > k or any(seen is not a_i for seen, a_i in zip(f.coded, a)):  # a new chain
+            f.u, f.coded = torch.zeros((f.phi.shape[1], self.width), dtype=f.phi.dtype, device=f.phi.device), []
+        for i in range(len(f.coded), k):
+            if self.enriched:
+                f.u.scatter_(1, (self.offsets[i] + a[i])[:, None], 1.0)  # u^{i+2} = (u^{i+1}, a^{i+1})
+            f.coded.append(a[i])
+        f.u[:, : self.features] = f.phi[k]
+        h, layers = f.u, self.layers()
+        for layer, (weight, bias) in enumerate(layers):
+            h = torch.addmm(bias[k], h, weight[k])  # (B, out)
+            if layer < len(layers) - 1:
+                h = torch.relu(h)
+        return masked(h[:, : self.nvec[k]], None if f.valid is None else f.valid[k])
 
 
 # ---------------------------------------------------------------------------------------------
-# The agent: MAN, DQN, Double DQN and branch on the stacked networks
+# The agent: MAN, DQN, Double DQN and branch, running the reference block on the stacked networks
 # ---------------------------------------------------------------------------------------------
 
 
 class Agent:
-    """MAN, DQN, Double DQN and Action Branching as one agent: they differ in the heads and
-    the target only.
+    """MAN, DQN, Double DQN and Action Branching as one agent, made from a :class:`Config`: they
+    differ in the networks' heads and in the rule of :func:`reference_targets`, nowhere else.
 
-    - ``man``: n networks, ``Q^k`` over ``u^k`` with ``K^k`` outputs; the target is chosen by
-      ``target`` (``paper``, ``code``, ``chain``), each level evaluated Double-DQN style.
-    - ``dqn`` / ``ddqn``: one network over the flat product action (``prod(K^k)`` outputs,
-      mixed-radix index); target :func:`dqn_target` / :func:`ddqn_target`.
-    - ``branch``: the ablation of the enriched state (BDQ, Tavakoli et al. 2018, without its
-      dueling head): n heads with ``K^k`` outputs over ``φ(s)`` alone, on one shared torso;
-      target :func:`branch_target`.
+    - ``man``: n heads, ``Q^k`` over ``u^k`` with ``K^k`` outputs; the target of ``config.target``;
+    - ``dqn``, ``ddqn``: one head over the ``prod(K^k)`` joint actions (:func:`flat_index`);
+    - ``branch``: n heads over ``φ(s)`` alone, on a shared torso (BDQ without its dueling head).
 
-    MAN with one sub-action is Double DQN exactly (tested). The networks are :class:`QNetworks`,
-    the fast equivalent of :class:`ReferenceQNetworks`. ``act(obs, explore)`` is ε-greedy
-    with ``self.epsilon``, which the training loop schedules: per sub-action (``explore="sub"``,
-    Algorithm 1) or once per joint action (``"joint"``, as DQN explores). ``obs_dim`` is the
-    length of a flat observation, or the (C, H, W) shape of a stack of frames (Nature CNN
-    torsos, see :class:`QNetworks`). Where the env gives action masks, acting and every greedy
-    max of the targets run over the valid actions only.
+    The networks are :class:`QNetworks`. ``act`` is ε-greedy with ``self.epsilon``, which the loop
+    schedules: per sub-action (Algorithm 1), or with ``config.explore = "joint"`` the whole action
+    random or the whole greedy chain. ``obs_dim`` is the length of a flat observation or the
+    (C, H, W) shape of a stack of frames. Where the env gives action masks, every choice and every
+    max of the targets runs over the valid actions only (:class:`Masked`).
     """
 
-    def __init__(self, obs_dim, nvec, agent="man", target="paper", hidden=(128, 128), lr=1e-3,
-                 gamma=0.99, tau=0.005, target_update_every=0, loss="huber", device="cpu", seed=0,
-                 shared_torso=False, adam_eps=1e-8, explore="sub", compile=False):
-        for name, value in (("agent", agent), ("target", target), ("loss", loss), ("explore", explore)):
-            check_choice(name, value)
-        self.kind, self.target, self.loss, self.explore = agent, target, loss, explore
-        self.factored = agent in ("man", "branch")  # a head per sub-action, not one flat head
+    def __init__(self, obs_dim, nvec, config: Config | None = None):
+        self.config = config = Config() if config is None else config
+        config.validate()
+        self.kind = config.agent
+        self.factored = self.kind in ("man", "branch")  # a head per sub-action, not one flat head
         self.env_nvec = tuple(int(K) for K in nvec)
         self.nvec = self.env_nvec if self.factored else (math.prod(self.env_nvec),)
         self.n = len(self.nvec)
+        self.device = torch.device(resolve_device(config.device))
         if not self.factored:
-            check_flat_head(self.nvec[0], hidden[-1], memory_bytes(device))
-        self.gamma, self.tau, self.target_update_every = gamma, tau, target_update_every
-        self.device = torch.device(device)
-        branch = agent == "branch"
+            check_flat_head(self.nvec[0], config.hidden[-1], memory_bytes(self.device))
+        branch = self.kind == "branch"
         with torch.random.fork_rng(devices=[]):  # the one seeding point of the weights
-            torch.manual_seed(seed)
-            self.q_online = QNetworks(obs_dim, self.nvec, hidden, shared_torso or branch,
+            torch.manual_seed(config.seed)
+            self.q_online = QNetworks(obs_dim, self.nvec, config.hidden, config.shared_torso or branch,
                                       enriched=not branch).to(self.device)
         self.q_target = copy.deepcopy(self.q_online).requires_grad_(False)
-        # fused Adam: one kernel for all parameters (README, *Speed*)
-        self.optimizer = torch.optim.Adam(self.q_online.parameters(), lr=lr, eps=adam_eps, fused=True)
-        self.rng = np.random.default_rng(seed)  # exploration
-        self.epsilon = 1.0
-        self.updates = 0
-        # compile=True: the loss (targets, forward, and so its backward) through torch.compile,
-        # with CUDA graphs on a GPU; the same results within float rounding (README, *Speed*)
-        self.compiled_loss = self.td_loss if not compile else torch.compile(
-            self.td_loss, mode="reduce-overhead" if self.device.type == "cuda" else None)
+        # fused Adam: one kernel for all parameters
+        self.optimizer = torch.optim.Adam(self.q_online.parameters(), lr=config.lr, eps=config.adam_eps, fused=True)
+        self.rng = np.random.default_rng(config.seed)  # exploration
+        self.epsilon, self.updates = 1.0, 0
+        # the rule of reference_targets: MAN's reading, or the baseline's own
+        self.target = config.target if self.kind == "man" else self.kind
+        self.loss = functools.partial(reference_loss, self.q_online, self.q_target, gamma=config.gamma,
+                                      target=self.target, loss=config.loss)
+        if config.compile:  # the loss and so its backward through torch.compile; CUDA graphs on a GPU
+            self.loss = torch.compile(self.loss, mode="reduce-overhead" if self.device.type == "cuda" else None)
 
-    # -- acting: Algorithm 1, lines 5-7 -------------------------------------------------------
-
-    @torch.no_grad()
-    def chain(self, s, explored=None, valid=None):
-        """The sub-actions one after another (Algorithm 1, lines 5-7): ``a^k = explored(k)``,
-        a sub-action chosen at random, or where that is None the greedy ``argmax Q^k(u^k, ·; θ)``
-        at ``u^k = (s, a^1, ..., a^{k-1})`` (Definition 2) over the actions that ``valid``
-        (from :meth:`valid`) allows. Acting (ε-greedy) and the greedy chain of the targets
-        (``explored=None``) both choose here. ``s``: (B, *obs_shape). Returns (B, n) long."""
-        net, B = self.q_online, s.shape[0]
-        phi = None  # (n, B, F), computed at the first greedy choice: a CNN costs milliseconds
-        u = torch.zeros((B, net.width), device=s.device)  # φ^k(s), then the codes of a^1..a^{k-1}
-        a = []
-        for k in range(self.n):
-            a_k = None if explored is None else explored(k)
-            if a_k is None:  # greedy
-                phi = net.encode(s) if phi is None else phi
-                u[:, : net.features] = phi[k]
-                a_k = masked(net.level(k, u), None if valid is None else valid[k]).argmax(dim=-1)  # (B,)
-            else:  # a random a^k
-                a_k = torch.full((B,), a_k, dtype=torch.long, device=s.device)
-            a.append(a_k)
-            if k < self.n - 1 and net.enriched:
-                u.scatter_(1, (net.offsets[k] + a_k)[:, None], 1.0)  # u^{k+1} = (u^k, a^k)
-        return torch.stack(a, dim=1)
-
-    def greedy(self, s, valid=None):
-        """The greedy chain of the online nets, ``A^k = argmax Q^k((s, A^{1:k-1}); θ^k)``
-        (Algorithm 1, the argmax line): (B, *obs_shape) -> (B, n) long."""
-        return self.chain(s, None, valid)
+    def state(self, s, mask=None):
+        """A batch of observations as the networks read it: a tensor, or :class:`Masked` with the
+        valid actions where the env gives a mask of sub-actions (B, K^1 + ... + K^n)."""
+        s = torch.as_tensor(s, device=self.device)
+        return s if mask is None else Masked(s, self.valid(torch.as_tensor(mask, device=self.device)))
 
     @torch.no_grad()
     def act(self, obs, explore=True, mask=None) -> np.ndarray:
-        """Choose ``a^1, ..., a^n`` one after another, ε-greedily per sub-action or per joint
-        action (``self.explore``); returns the env action (sub-actions, whatever head the
-        agent has). ``mask``: the valid sub-actions, :func:`env_mask` of the env's info, or None."""
-        s = torch.as_tensor(np.asarray(obs), device=self.device)[None]  # (1, *obs_shape)
-        valid = None if mask is None else self.valid(torch.as_tensor(mask, device=self.device)[None])
-        # "joint": one draw for the whole action; "sub": one per sub-action (the same for DQN)
-        joint = explore and self.explore == "joint" and self.rng.random() < self.epsilon
-
-        def explored(k):  # π^k(u^k) explores with probability ε: a uniformly random (valid) a^k
-            if joint or explore and self.explore == "sub" and self.rng.random() < self.epsilon:
-                if valid is None:
-                    return int(self.rng.integers(self.nvec[k]))
-                return int(self.rng.choice(np.flatnonzero(valid[k, 0, : self.nvec[k]].cpu().numpy())))  # a valid one
-            return None  # the greedy a^k
-
-        a = self.chain(s, explored, valid)[0].cpu().numpy()  # (n,)
+        """The env action (sub-actions, whatever the head) at one observation: the greedy chain, or
+        the ε-greedy one. ``mask``: the valid sub-actions, :func:`env_mask` of the env's info."""
+        s = self.state(np.asarray(obs)[None], None if mask is None else np.asarray(mask)[None])
+        if not explore:
+            a = greedy_chain(self.q_online, s)[0].cpu().numpy()
+        else:
+            epsilon = self.epsilon
+            if self.config.explore == "joint":  # one draw: every sub-action random, or none
+                epsilon = float(self.rng.random() < self.epsilon)
+            a = epsilon_greedy_chain(self.q_online, s, epsilon, self.rng)
         return a if self.factored else split_index(int(a[0]), self.env_nvec)
 
-    # -- the targets: Algorithm 1's y^k line ------------------------------------------------------
-
-    @torch.no_grad()
     def targets(self, s, a, r, s_next, terminated, mask=None, mask_next=None):
-        """``y^k`` for every level: (B, n). ``a`` are the head's actions (flat for DQN);
-        ``mask``, ``mask_next``: the env's masks of s and s' (see :class:`Batch`), or None."""
-        valid_next = self.valid(mask_next)
-        if self.kind == "man":
-            return self.man_targets(s, a, r, s_next, terminated, mask, valid_next)
-        if self.kind == "branch":  # the heads ignore the prefix: the greedy chain is each head's argmax
-            return branch_target(r, terminated, self.gamma, self.greedy_values(s_next, valid_next))
-        valid_flat = None if valid_next is None else valid_next[0]  # one flat head
-        q_next_target = self.q_target(self.q_target.encode(s_next))[0]  # (B, K)
-        if self.kind == "dqn":
-            return dqn_target(r, terminated, self.gamma, masked(q_next_target, valid_flat))[:, None]
-        q_next_online = masked(self.q_online(self.q_online.encode(s_next))[0], valid_flat)  # (B, K)
-        return ddqn_target(r, terminated, self.gamma, q_next_online, q_next_target)[:, None]
-
-    def man_targets(self, s, a, r, s_next, terminated, mask, valid_next):
-        """``y^k = r_t + γ (1 − D_t) Q^j(u^j_{t+1}, A^j; θ⁻)``, j = 1 + (k mod n) (Algorithm 1,
-        Eq. (7)), each level's value evaluated Double-DQN style; the readings differ in the
-        prefix that ``u^j_{t+1}`` carries."""
-        if self.target == "paper":  # the greedy chain A_next at s_{t+1}
-            return man_target(r, terminated, self.gamma, self.greedy_values(s_next, valid_next))
-        if self.target == "code":  # the transition's own a^{1:j-1}_t
-            return man_target(r, terminated, self.gamma, self.prefix_values(s_next, a, valid_next))
-        # "chain": Definition 3 within the step, Eq. (6) across it
-        v1_next = self.prefix_values(s_next, a, valid_next)[:, 0]  # u^1_{t+1} = s_{t+1}: no prefix
-        return chain_target(r, terminated, self.gamma, self.prefix_values(s, a, self.valid(mask)), v1_next)
-
-    def greedy_values(self, s, valid=None):
-        """``v[:, k] = Q^k(u^k, A^k; θ⁻^k)`` along the greedy chain ``A`` of the online nets:
-        the online nets select, the target nets evaluate. (B, *obs_shape) -> (B, n)."""
-        A = self.greedy(s, valid)  # (B, n)
-        q = self.q_target(self.q_target.enrich(s, A))  # (n, B, max K)
-        return q.gather(-1, A.T[..., None]).squeeze(-1).T  # (B, n)
-
-    def prefix_values(self, s, prefix, valid=None):
-        """``v[:, k] = Q^k(u^k, A^k; θ⁻^k)`` with ``u^k`` carrying ``prefix[:, :k-1]`` and
-        ``A^k = argmax Q^k(u^k, ·; θ^k)`` over the valid actions (:func:`double_q`). (B, n)."""
-        q_online = masked(self.q_online(self.q_online.enrich(s, prefix)), valid)  # (n, B, max K)
-        return double_q(q_online, self.q_target(self.q_target.enrich(s, prefix))).T  # (B, n)
-
-    # -- learning ----------------------------------------------------------------------------
+        """``y^k`` of every level (:func:`reference_targets`), ``a`` the head's actions (flat for DQN)."""
+        return reference_targets(self.q_online, self.q_target, self.state(s, mask), a, r, self.state(s_next, mask_next),
+                                 terminated, self.config.gamma, self.target)
 
     def update(self, batch: Batch) -> float:
-        """One gradient step on the loss of Section IV-B (Eq. (8)) for all n networks; returns it.
-
-        ``L = sum_k E[(y^k − Q^k(u^k_t, a^k_t))^2]``: networks with torsos of their own share
-        no parameters, so the sum gives each ``θ^k`` the gradient of its own loss (Algorithm 1
-        accumulates Δ^k per k); a shared torso gets the sum of the n gradients.
-        """
+        """One gradient step on the loss of Eq. (8) (:func:`reference_loss`), then the target
+        networks' update (:func:`update_target`); returns the loss."""
         s, a_env, r, s_next, terminated, mask, mask_next = (
             None if x is None else torch.as_tensor(x, device=self.device) for x in batch)
         a = a_env if self.factored else flat_index(a_env, self.env_nvec)[:, None]  # (B, n)
-        loss = self.compiled_loss(s, a, r, s_next, terminated, mask, mask_next)
+        loss = self.loss(self.state(s, mask), a, r, self.state(s_next, mask_next), terminated)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
         self.updates += 1
-        self.update_target()
+        update_target(self.q_target, self.q_online, self.updates, self.config.tau, self.config.target_update_every)
         return loss.item()
 
-    def td_loss(self, s, a, r, s_next, terminated, mask, mask_next):
-        """``sum_k mean_B (y^k − Q^k(u^k_t, a^k_t))²`` (Huber or squared), ``a``: the head's actions."""
-        y = self.targets(s, a, r, s_next, terminated, mask, mask_next)  # (B, n)
-        q = self.q_online(self.q_online.enrich(s, a))  # (n, B, max K)
-        q_taken = q.gather(-1, a.T[..., None]).squeeze(-1).T  # (B, n): Q^k(u^k_t, a^k_t)
-        td_loss = F.smooth_l1_loss if self.loss == "huber" else F.mse_loss
-        loss = td_loss(q_taken, y, reduction="none").mean(dim=0).sum()
-        return loss
-
-    @torch.no_grad()
-    def update_target(self):
-        """θ⁻ ← τ θ + (1 − τ) θ⁻ after every update, or θ⁻ ← θ every C updates when
-        ``target_update_every = C > 0`` (Algorithm 1, last lines)."""
-        if self.target_update_every > 0:
-            if self.updates % self.target_update_every == 0:
-                hard_update(self.q_target, self.q_online)
-            return
-        soft_update(self.q_target, self.q_online, self.tau)
-
-    # -- engineering: action masks and saved state ---------------------------------------------
-
     def valid(self, mask):
-        """The valid outputs of each head from the env's mask of sub-actions (see
-        :class:`Batch`): (B, K^1 + ... + K^n) bool -> (n, B, max K) bool; None stays None."""
-        if mask is None:
-            return None
+        """The valid outputs of each head from the env's mask of sub-actions (see :class:`Batch`):
+        (B, K^1 + ... + K^n) bool -> (n, B, max K) bool."""
         per_sub_action = torch.split(mask, self.env_nvec, dim=-1)  # n x (B, K^k)
         heads = per_sub_action if self.factored else [joint_mask(per_sub_action)]
         valid = torch.zeros((self.n, mask.shape[0], max(self.nvec)), dtype=torch.bool, device=mask.device)
@@ -941,189 +976,6 @@ class Trainer:
 
 
 # ---------------------------------------------------------------------------------------------
-# The networks' fast path: stacked heads, the Nature CNN torsos
-# ---------------------------------------------------------------------------------------------
-
-
-class NatureCNN(nn.Module):
-    """The convolutional torso of the Nature DQN (Mnih et al. 2015): 32 filters 8×8 stride 4,
-    64 4×4 stride 2, 64 3×3 stride 1, ReLU, on uint8 frames scaled to [0, 1].
-    (B, C, 84, 84) uint8 -> (copies, B, 3136).
-
-    ``copies`` independent torsos (one per sub-action, as the paper's Atari networks, §V-C) run
-    as one grouped convolution per layer, for the reason :class:`QNetworks` stacks its weights:
-    group g sees all C frames with filters of its own, which is exactly a separate CNN (tested);
-    PyTorch's default initialisation of a grouped convolution is that of each group alone.
-    """
-
-    def __init__(self, frames_shape, copies=1):
-        super().__init__()
-        channels = frames_shape[0]
-        self.copies = copies
-        self.convs = nn.ModuleList([
-            nn.Conv2d(channels * copies, 32 * copies, 8, stride=4, groups=copies),
-            nn.Conv2d(32 * copies, 64 * copies, 4, stride=2, groups=copies),
-            nn.Conv2d(64 * copies, 64 * copies, 3, stride=1, groups=copies),
-        ])
-        with torch.no_grad():
-            self.features = self(torch.zeros((1, *frames_shape), dtype=torch.uint8)).shape[-1]
-
-    def forward(self, frames):
-        x = frames.float() / 255.0  # (B, C, H, W) in [0, 1]
-        if self.copies > 1:
-            x = x.repeat(1, self.copies, 1, 1)  # (B, copies C, H, W): every group sees all C frames
-        for conv in self.convs:
-            x = torch.relu(conv(x))
-        return x.reshape(x.shape[0], self.copies, -1).transpose(0, 1)  # (copies, B, 64·7·7)
-
-
-class MLPTorso(nn.Module):
-    """One hidden layer (ReLU) shared by all heads, for flat observations: (B, D) -> (1, B, F)."""
-
-    def __init__(self, obs_dim, width):
-        super().__init__()
-        self.linear, self.features = nn.Linear(obs_dim, width), width
-
-    def forward(self, s):
-        return torch.relu(self.linear(s.float()))[None]
-
-
-class QNetworks(nn.Module):
-    """``Q^1, ..., Q^n``: network k maps the enriched state ``u^k`` to ``K^k`` values. DQN and
-    Double DQN use it with n = 1 and ``K^1 = prod(K^k)``.
-
-    A network is a torso ``φ^k`` and an MLP head (ReLU): ``Q^k(u^k) = head^k(φ^k(s), a^{1:k-1})``.
-    For a flat observation the torso is the identity (the maze, the stacking task); for a
-    (C, H, W) stack of frames it is the Nature CNN (:class:`NatureCNN`), one per sub-action as
-    in the paper. With ``shared_torso=True`` all heads share one torso (the shared feature
-    module of the paper's conclusion; same loss, fewer parameters): one Nature CNN for frames,
-    or, for a flat observation, the first hidden layer (:class:`MLPTorso`). With
-    ``enriched=False`` head k sees ``φ(s)`` only, never ``a^{1:k-1}`` (the ``branch`` agent).
-
-    Why the head weights are stacked: on a CPU, small matmuls cost little next to the fixed
-    cost of each torch call, so n separate MLPs are n times slower than they need be. Each
-    layer holds the weights of all n heads as one (n, in, out) tensor and evaluates them with
-    one batched matmul. The math is exactly that of n separate ``nn.Linear`` stacks: every
-    input ``u^k`` is zero-padded to one common width (``F + K^1 + ... + K^{n-1}``, F features),
-    head k's weights for the padding are zero and, fed only zeros, get zero gradients; outputs
-    past ``K^k`` are padding too and read as -inf. Each head starts as PyTorch's default
-    ``nn.Linear`` initialisation for its own true width. The functions are those of
-    :class:`ReferenceQNetworks` (tested); the speed-up is measured in README, *Speed*.
-    """
-
-    def __init__(self, obs_dim, nvec, hidden, shared_torso=False, enriched=True):
-        super().__init__()
-        # obs_dim: the length of a flat observation, or the (C, H, W) shape of frames
-        obs_shape = (int(obs_dim),) if np.ndim(obs_dim) == 0 else tuple(int(d) for d in obs_dim)
-        self.obs_shape, self.nvec, self.n = obs_shape, tuple(nvec), len(nvec)
-        self.enriched = enriched
-        if len(obs_shape) > 1:
-            self.torso = NatureCNN(obs_shape, copies=1 if shared_torso else self.n)
-        elif shared_torso:
-            self.torso, hidden = MLPTorso(obs_shape[0], hidden[0]), hidden[1:]
-        else:
-            self.torso = None  # φ(s) = s
-        self.features = obs_shape[0] if self.torso is None else self.torso.features
-        # the one-hot code of a^k starts at offsets[k]; without enrichment there are no codes
-        self.offsets = [self.features + (sum(self.nvec[:k]) if enriched else 0) for k in range(self.n)]
-        self.width = self.offsets[-1]  # φ(s) and the one-hot codes of a^1..a^{n-1}
-        widths = [self.width, *hidden, max(self.nvec)]
-        self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
-        for layer, (w_in, w_out) in enumerate(zip(widths[:-1], widths[1:])):
-            weight, bias = torch.zeros(self.n, w_in, w_out), torch.zeros(self.n, 1, w_out)
-            for k in range(self.n):
-                true_in = self.offsets[k] if layer == 0 else w_in  # u^k is this wide
-                true_out = self.nvec[k] if layer == len(widths) - 2 else w_out
-                linear = nn.Linear(true_in, true_out)
-                weight[k, :true_in, :true_out] = linear.weight.detach().T
-                bias[k, 0, :true_out] = linear.bias.detach()
-            self.weights.append(nn.Parameter(weight))
-            self.biases.append(nn.Parameter(bias))
-        code_mask = torch.zeros(self.n, self.width - self.features)  # row k: the codes that u^k holds
-        valid = torch.zeros(self.n, max(self.nvec), dtype=torch.bool)  # row k: the K^k outputs
-        for k in range(self.n):
-            code_mask[k, : self.offsets[k] - self.features] = 1.0
-            valid[k, : self.nvec[k]] = True
-        self.register_buffer("code_offsets", torch.tensor(self.offsets[:-1]) - self.features, persistent=False)
-        self.register_buffer("code_mask", code_mask)
-        self.register_buffer("valid", valid)
-        self.padded = min(self.nvec) < max(self.nvec)  # a head with fewer outputs than the widest
-
-    def layers(self):
-        """The (weight, bias) of each layer. Read from the ParameterLists' own dicts: indexing
-        or iterating a ParameterList costs some microseconds a layer, as much as the layer's
-        matmul in a batch-1 head, and acting evaluates one head after another."""
-        return list(zip(self.weights._parameters.values(), self.biases._parameters.values()))
-
-    def encode(self, s):
-        """``φ^k(s)`` for every k: (B, *obs_shape) -> (n, B, F). A view, not n copies, where the
-        torso is shared or the identity."""
-        phi = s.float()[None] if self.torso is None else self.torso(s)  # (1 or n, B, F)
-        return phi.expand(self.n, -1, -1)
-
-    def enrich(self, s, a):
-        """``u^k = (φ^k(s), a^1, ..., a^{k-1})`` for every k at once, zero-padded to one width:
-        :func:`enrich` (Definition 2) of each level, stacked. ``s``: (B, *obs_shape); ``a``:
-        (B, n) long. Returns (n, B, width)."""
-        phi = self.encode(s)  # (n, B, F)
-        if not self.enriched:
-            return phi  # u^k = φ(s)
-        codes = torch.zeros((s.shape[0], self.width - self.features), dtype=phi.dtype, device=phi.device)
-        codes.scatter_(1, a[:, :-1] + self.code_offsets, 1.0)  # (B, codes): a^{1:n-1}
-        codes = codes[None] * self.code_mask[:, None, :]  # (n, B, codes): u^k keeps a^{1:k-1} only
-        return torch.cat([phi, codes], dim=-1)
-
-    def forward(self, u):
-        """``Q^k(u^k, ·)`` for every k at once: (n, B, width) -> (n, B, max K), -inf past K^k."""
-        h, layers = u, self.layers()
-        for layer, (weight, bias) in enumerate(layers):
-            h = torch.baddbmm(bias, h, weight)  # (n, B, out): n matmuls in one call
-            if layer < len(layers) - 1:
-                h = torch.relu(h)
-        # the padding past K^k; where there is none, not a pass over every output for nothing
-        # (a sixth of a DQN update on HalfCheetah's 15,625 outputs)
-        return h.masked_fill(~self.valid[:, None, :], -math.inf) if self.padded else h
-
-    def level(self, k, u_k):
-        """``Q^{k+1}(u^{k+1}, ·)`` of one head: (B, width) -> (B, K^{k+1})."""
-        h, layers = u_k, self.layers()
-        for layer, (weight, bias) in enumerate(layers):
-            h = torch.addmm(bias[k], h, weight[k])  # (B, out)
-            if layer < len(layers) - 1:
-                h = torch.relu(h)
-        return h[:, : self.nvec[k]]
-
-
-# ---------------------------------------------------------------------------------------------
-# Action masks
-# ---------------------------------------------------------------------------------------------
-
-
-def env_mask(info) -> np.ndarray | None:
-    """``info["action_mask"]`` (one int8 array per sub-action, the format of
-    ``MultiDiscrete.sample(mask=...)``) as one bool vector (K^1 + ... + K^n), or None."""
-    mask = info.get("action_mask")
-    return None if mask is None else np.concatenate(mask).astype(bool)
-
-
-def joint_mask(masks):
-    """Valid joint actions from per-sub-action masks: ``a`` is valid when every ``a^k`` is.
-
-    ``masks``: n tensors (B, K^k) bool. Returns (B, prod K^k) bool, in :func:`flat_index` order.
-    """
-    joint = masks[0]
-    for mask_k in masks[1:]:
-        joint = (joint[:, :, None] & mask_k[:, None, :]).flatten(1)  # (B, K^1...K^k)
-    return joint
-
-
-def masked(q, valid):
-    """:func:`masked_values` for the stacked heads: ``valid`` may have more columns than ``q``
-    (the padding of heads with fewer than max K outputs), of which the first ones count."""
-    return masked_values(q, None if valid is None else valid[..., : q.shape[-1]])
-
-
-# ---------------------------------------------------------------------------------------------
 # The frame replay buffer and memory
 # ---------------------------------------------------------------------------------------------
 
@@ -1291,93 +1143,110 @@ def check_flat_head(joint_actions, width, memory):
 # ---------------------------------------------------------------------------------------------
 
 
+ALGORITHM, RUN = "Algorithm", "Run"  # the panels of the options in man train --help
+
+
+def setting(default, panel=ALGORITHM, at_least=None, at_most=None, above=None):
+    """A :class:`Config` field: its default, the panel of its option, and its bounds (each width of
+    a tuple within them), which :meth:`Config.validate` and the option's parser both check."""
+    return field(default=default, metadata={"panel": panel, "at_least": at_least, "at_most": at_most, "above": above})
+
+
+def bounds(metadata) -> str:
+    """A field's bounds in words: "at least 1", "in [0, 1]", "in (0, 1]", "positive"."""
+    low, high, above = metadata["at_least"], metadata["at_most"], metadata["above"]
+    if high is not None:
+        return f"in [{low}, {high}]" if above is None else f"in ({above}, {high}]"
+    return f"at least {low}" if above is None else "positive"
+
+
 @dataclass
 class Config:
-    """Every setting of a run. Defaults follow the paper (Section V-A) except where noted.
+    """Every setting of a run, each declared once. Defaults follow the paper (Section V-A) except
+    where noted.
 
-    Each field's docstring is its one declaration: the first paragraph is the help of its
-    ``man train`` option and its row in the README's table of options (harness/settings.py
-    reads it; a test holds the table to it)."""
+    The docstring of a field is the help of its ``man train`` option (its first paragraph) and its
+    row in the README's table of options; its :func:`setting` gives the option's panel and bounds."""
 
-    agent: str = "man"
+    agent: str = setting("man")
     """The agent: ``man``; the flat baselines ``dqn`` and ``ddqn`` (Double DQN); or ``branch``,
     MAN without the enriched state (independent heads on a shared torso)."""
-    target: str = "paper"
+    target: str = setting("paper")
     """Reading of the MAN target: ``paper`` (Algorithm 1), ``code`` (the authors' code) or
     ``chain`` (Definition 3) (README: 'The target')."""
-    steps: int = 30_000
+    steps: int = setting(30_000, RUN, at_least=1)
     """Environment steps (the maze: 60,000; its sparse reward and any other env: 30,000).
 
     Smaller than a paper run, so that a 6-D maze takes minutes."""
-    hidden: tuple[int, ...] = (128, 128)
+    hidden: tuple[int, ...] = setting((128, 128), at_least=1)
     """Hidden widths of each Q-network's head, comma-separated (Atari: 512, after the Nature CNN).
 
     The paper's maze networks: 256-512-256 (``Config.paper()``)."""
-    shared_torso: bool = False
+    shared_torso: bool = setting(False)
     """One torso for all sub-action heads: the Nature CNN on frames, the first hidden layer on
     flat observations (``branch`` always shares)."""
-    lr: float = 1e-4
+    lr: float = setting(1e-4, above=0)
     """Adam learning rate.
 
     The best of a sweep over 3e-5..3e-3 for all four agents on the 4-D maze (REPRODUCTION.md).
     The authors' maze code: 1e-3 for MAN, 1e-5 for DQN."""
-    adam_eps: float = 1e-8
+    adam_eps: float = setting(1e-8, above=0)
     """Adam's ε (Atari: 1.5e-4)."""
-    gamma: float = 0.99
+    gamma: float = setting(0.99, at_least=0, at_most=1)
     """Discount γ (the maze's 0.5 is for its shaped reward; ``--reward sparse``, stack, Atari and
     any other env: 0.99)."""
-    tau: float = 0.005
+    tau: float = setting(0.005, above=0, at_most=1)
     """Soft target update θ⁻ ← τθ + (1 − τ)θ⁻ after every gradient step."""
-    target_update_every: int = 0
+    target_update_every: int = setting(0, at_least=0)
     """If > 0: a hard target copy every that many updates instead of the soft update."""
-    batch_size: int = 32
+    batch_size: int = setting(32, at_least=1)
     """Minibatch size B."""
-    buffer_size: int = 100_000
+    buffer_size: int = setting(100_000, at_least=1)
     """Replay capacity."""
-    learning_starts: int = 1_000
+    learning_starts: int = setting(1_000, at_least=0)
     """The burn-in: steps of uniformly random (valid) actions before the first update; ε
     decays from there.
 
     The authors' code: a 10k random burn-in."""
-    train_every: int = 1
+    train_every: int = setting(1, at_least=1)
     """Environment steps per gradient update."""
-    eps_start: float = 1.0
+    eps_start: float = setting(1.0, at_least=0, at_most=1)
     """ε when the burn-in ends and the decay begins."""
-    eps_end: float = 0.1
+    eps_end: float = setting(0.1, at_least=0, at_most=1)
     """ε after the decay."""
-    eps_decay_steps: int = 10_000
+    eps_decay_steps: int = setting(10_000, at_least=0)
     """Steps of the linear decay of ε, from the end of the burn-in on."""
-    explore: str = "sub"
+    explore: str = setting("sub")
     """ε-greedy per sub-action (``sub``, Algorithm 1) or per joint action (``joint``: the whole
     action random or the whole greedy chain, as DQN explores)."""
-    loss: str = "huber"
+    loss: str = setting("huber")
     """The TD loss: ``huber`` or ``mse`` (the paper's).
 
     Huber learns the maze far better (README, *Defaults that depart from the paper*)."""
-    eval_every: int = 5_000
+    eval_every: int = setting(5_000, RUN, at_least=0)
     """An evaluation every that many steps (0: only at the end)."""
-    eval_episodes: int = 100
+    eval_episodes: int = setting(100, RUN, at_least=1)
     """Episodes per evaluation."""
-    eval_steps: int = 0
+    eval_steps: int = setting(0, RUN, at_least=0)
     """If > 0, each evaluation also plays whole episodes until this many steps (the locomotion
     benchmark: 5000)."""
-    eval_epsilon: float = 0.0
+    eval_epsilon: float = setting(0.0, RUN, at_least=0, at_most=1)
     """ε of the evaluation episodes (0: greedy; the Atari protocol: 0.05)."""
-    checkpoint_every: int = 0
+    checkpoint_every: int = setting(0, RUN, at_least=0)
     """A checkpoint every that many steps (0: only on Ctrl-C and at the end).
 
     In Python, a :class:`Checkpoint` event every that many steps (0: never), whose receiver
     saves ``Trainer.state_dict()``."""
-    eval_seed: int = 1_000_000
+    eval_seed: int = setting(1_000_000, RUN, at_least=0)
     """Evaluation episode i resets its env with seed EVAL_SEED + i.
 
     Every evaluation, of every run and agent, sees the same episodes."""
-    seed: int = 0
+    seed: int = setting(0, RUN, at_least=0)
     """Seeds the weights, exploration, replay sampling and the training env."""
-    compile: bool = False
+    compile: bool = setting(False, RUN)
     """Compile the update with ``torch.compile`` (a GPU: CUDA graphs): faster after seconds to
     minutes of compiling; results equal to float rounding, not bit for bit (README: 'Speed')."""
-    device: str = "auto"
+    device: str = setting("auto", RUN)
     """``auto`` (cuda when available), ``cpu`` or ``cuda``."""
 
     @classmethod
@@ -1430,32 +1299,18 @@ class Config:
 
     def validate(self):
         """Raise ValueError naming the first setting that cannot run."""
-        for name in CHOICES:
-            check_choice(name, getattr(self, name))
-        positive = ("steps", "batch_size", "buffer_size", "train_every", "eval_episodes")
-        for name in positive:
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be at least 1, not {getattr(self, name)}")
-        for name in ("learning_starts", "eps_decay_steps", "eval_every", "eval_steps", "target_update_every",
-                     "checkpoint_every"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be at least 0, not {getattr(self, name)}")
-        for name, value in vars(self).items():
-            if isinstance(value, float) and not math.isfinite(value):
-                raise ValueError(f"{name} must be a finite number, not {value}")
-        if not self.hidden or min(self.hidden) < 1:
-            raise ValueError(f"hidden must be one or more positive widths, not {self.hidden}")
-        if not self.lr > 0:
-            raise ValueError(f"lr must be positive, not {self.lr}")
-        if not 0 <= self.gamma <= 1:
-            raise ValueError(f"gamma must be in [0, 1], not {self.gamma}")
-        if not 0 < self.tau <= 1:
-            raise ValueError(f"tau must be in (0, 1], not {self.tau}")
-        if not self.adam_eps > 0:
-            raise ValueError(f"adam_eps must be positive, not {self.adam_eps}")
-        for name in ("eps_start", "eps_end", "eval_epsilon"):
-            if not 0 <= getattr(self, name) <= 1:
-                raise ValueError(f"{name} must be in [0, 1], not {getattr(self, name)}")
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name in CHOICES:
+                check_choice(f.name, value)
+            if f.name == "hidden" and not value:
+                raise ValueError("hidden must be one or more widths, not ()")
+            low, high, above = f.metadata["at_least"], f.metadata["at_most"], f.metadata["above"]
+            for x in value if isinstance(value, tuple) else (value,):
+                if isinstance(x, float) and not math.isfinite(x):
+                    raise ValueError(f"{f.name} must be a finite number, not {x}")
+                if (low is not None and x < low) or (high is not None and x > high) or (above is not None and x <= above):
+                    raise ValueError(f"{f.name} must be {bounds(f.metadata)}, not {value}")
         check_device(self.device)
 
 
@@ -1500,13 +1355,7 @@ def env_spaces(env) -> tuple[tuple[int, ...], tuple[int, ...]]:
 
 def make_agent(env, config: Config) -> Agent:
     """The agent that ``config`` describes, shaped for ``env``'s spaces."""
-    obs_shape, nvec = env_spaces(env)
-    return Agent(obs_shape, nvec, agent=config.agent, target=config.target, hidden=config.hidden,
-                 lr=config.lr, gamma=config.gamma, tau=config.tau,
-                 target_update_every=config.target_update_every, loss=config.loss,
-                 device=resolve_device(config.device), seed=config.seed,
-                 shared_torso=config.shared_torso, adam_eps=config.adam_eps, explore=config.explore,
-                 compile=config.compile)
+    return Agent(*env_spaces(env), config)
 
 
 def env_action(space, a):

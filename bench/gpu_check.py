@@ -143,9 +143,10 @@ def agreement(env, config: man.Config, device: str) -> dict:
             dev.act(held[1], explore=True, mask=mask)  # random sub-actions (valid ones where masked)
         with torch.no_grad():
             s = torch.as_tensor(held)
-            q_cpu = cpu.q_online(cpu.q_online.enrich(s, cpu.greedy(s)))
-            q_dev = dev.q_online(dev.q_online.enrich(s.to(device), dev.greedy(s.to(device)))).cpu()
-            same_greedy = (cpu.greedy(s) == dev.greedy(s.to(device)).cpu()).all(dim=-1).float().mean().item()
+            greedy_cpu, greedy_dev = man.greedy_chain(cpu.q_online, s), man.greedy_chain(dev.q_online, s.to(device))
+            q_cpu = cpu.q_online(s, greedy_cpu)
+            q_dev = dev.q_online(s.to(device), greedy_dev).cpu()
+            same_greedy = (greedy_cpu == greedy_dev.cpu()).all(dim=-1).float().mean().item()
     finally:
         torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = tf32
     losses = torch.tensor([loss_cpu, loss_dev])

@@ -80,6 +80,11 @@ def figures() -> dict:
             return paste.paste_and_run(Path(folder), 4_000, seed)
 
     @functools.lru_cache(maxsize=None)
+    def lesson(seed):
+        """The lesson's curve (``python reference.py``), at another seed."""
+        return paste.lesson_returns(seed)
+
+    @functools.lru_cache(maxsize=None)
     def sparse(seed, target, gamma=0.99):
         return t.deep_sparse_maze(target, gamma=gamma, seed=seed)
 
@@ -112,6 +117,8 @@ def figures() -> dict:
         "uncoupled-branch": (lambda seed: t.coupled("branch", None, seed), "test_on_the_uncoupled_maze_independent_heads_do_as_well", ">= 0.85"),
         "paste-learned": (lambda seed: pasted(seed)["learned"], "test_the_pasted_block_runs_alone_and_its_loop_learns_a_maze", ">= 0.75"),
         "paste-untrained": (lambda seed: pasted(seed)["untrained"], "(its control)", "<= 0.3"),
+        "lesson-first": (lambda seed: lesson(seed)[0], "test_the_pasted_block_alone_runs_its_lesson_and_prints_a_rising_curve", "<= -15"),
+        "lesson-last": (lambda seed: lesson(seed)[-1], "(the same test)", ">= -6.5"),
         "reach-man": (lambda seed: loco.reach("man", seed=seed), "test_man_learns_a_small_discretised_box_task", ">= -9"),
         "reach-untrained": (lambda seed: loco.reach("man", steps=0, seed=seed), "(its control)", "<= -20"),
     }

@@ -91,11 +91,10 @@ def network_ms(dims, repeats=200):
     stacked, reference = man.QNetworks(obs_dim, nvec, HIDDEN), man.ReferenceQNetworks(obs_dim, nvec, HIDDEN)
 
     def stacked_pass():
-        q = stacked(stacked.enrich(s, a))  # (n, B, 3)
-        q.gather(-1, a.T[..., None]).sum().backward()
+        man.taken(stacked(s, a), a).sum().backward()  # (n, B, 3) -> (B, n)
 
     def reference_pass():
-        sum(reference(k, s, a).gather(-1, a[:, k, None]).sum() for k in range(dims)).backward()
+        man.taken(reference(s, a), a).sum().backward()
 
     times = []
     for one_pass in (stacked_pass, reference_pass):

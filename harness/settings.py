@@ -1,6 +1,6 @@
 """The settings of a run, declared once: every ``man.Config`` field is an option of ``man train``
 whose default, type and help come from the field (its docstring's first paragraph), and whose
-panel and bounds come from ``OPTIONS`` here; the README's table of options is drawn from the
+panel and bounds come from its ``man.setting``; the README's table of options is drawn from the
 same command (``options_table``; a test holds the README to it). Then what a run's options
 resolve to: its env id and kwargs and its ``man.Config`` settings.
 
@@ -16,7 +16,7 @@ import functools
 import inspect
 import re
 import textwrap
-from typing import Callable, NamedTuple
+from typing import Callable
 
 import typer
 
@@ -25,7 +25,7 @@ import man
 from harness.environments import ENV_OPTIONS, ID_OPTIONS, PRESET_ENV_OPTIONS, default_config, env_spec
 from harness.errors import fail
 
-MAZE, ATARI, ALGORITHM, RUN = "Maze (--dims, --size, --max-steps)", "Atari (--game)", "Algorithm", "Run"
+MAZE, ATARI, ALGORITHM, RUN = "Maze (--dims, --size, --max-steps)", "Atari (--game)", man.ALGORITHM, man.RUN
 BOX = "A gymnasium id with a Box action (--bins)"
 
 Agents = enum.Enum("Agents", {name: name for name in man.AGENTS}, type=str)
@@ -39,50 +39,11 @@ Policies = enum.Enum("Policies", {"final": "final", "best": "best"}, type=str)
 CHOICE_TYPES = {"agent": Agents, "target": Targets, "loss": Losses, "explore": Explorations}  # man.CHOICES
 
 MAZE_DEFAULTS = man.Config.maze()  # the defaults that 'man train --help' shows: the maze's
-UNSET = object()
 
 
-class Option(NamedTuple):
-    """How 'man train' takes one ``man.Config`` field, besides its default and help."""
-
-    panel: str  # the group of the option in --help
-    min: float | None = None  # bounds that the parser checks, so that a bad value names its option
-    max: float | None = None
-    default: object = UNSET  # where the command's default is not the field's
-
-
-OPTIONS = {
-    "agent": Option(ALGORITHM),
-    "target": Option(ALGORITHM),
-    "hidden": Option(ALGORITHM),
-    "shared_torso": Option(ALGORITHM),
-    "lr": Option(ALGORITHM),
-    "adam_eps": Option(ALGORITHM),
-    "gamma": Option(ALGORITHM),
-    "tau": Option(ALGORITHM),
-    "target_update_every": Option(ALGORITHM, min=0),
-    "batch_size": Option(ALGORITHM, min=1),
-    "buffer_size": Option(ALGORITHM, min=1),
-    "learning_starts": Option(ALGORITHM, min=0),
-    "train_every": Option(ALGORITHM, min=1),
-    "eps_start": Option(ALGORITHM, min=0.0, max=1.0),
-    "eps_end": Option(ALGORITHM, min=0.0, max=1.0),
-    "eps_decay_steps": Option(ALGORITHM, min=0),
-    "explore": Option(ALGORITHM),
-    "loss": Option(ALGORITHM),
-    "steps": Option(RUN, min=1),
-    "seed": Option(RUN, min=0),
-    "eval_every": Option(RUN, min=0),
-    "eval_episodes": Option(RUN, min=1),
-    "eval_steps": Option(RUN, min=0),
-    "eval_epsilon": Option(RUN, min=0.0, max=1.0),
-    "eval_seed": Option(RUN, min=0),
-    "device": Option(RUN),
-    "compile": Option(RUN),
-    # the command checkpoints every 10k steps, unless an env's defaults ask for less often
-    # (run_settings); in Python a Trainer checkpoints only if asked
-    "checkpoint_every": Option(RUN, min=0, default=10_000),
-}
+# where the command's default is not the field's: the command checkpoints every 10k steps, unless
+# an env's defaults ask for less often (run_settings); in Python a Trainer checkpoints only if asked
+COMMAND_DEFAULTS = {"checkpoint_every": 10_000}
 
 
 @functools.cache  # read once a process: every option's help asks, and each man command makes them all
@@ -107,17 +68,18 @@ def config_parameters() -> list[inspect.Parameter]:
     """One Typer option per ``man.Config`` field, in the fields' order: ``--NAME`` (a flag for a
     bool field), of the field's type (a choice of man.CHOICES for the choices, a
     comma-separated text for ``hidden``), its default the maze's (what 'man train maze'
-    trains with) unless OPTIONS gives one, its help the field's."""
+    trains with) unless COMMAND_DEFAULTS gives one, its help the field's."""
     parameters = []
     for field in dataclasses.fields(man.Config):
-        spec = OPTIONS[field.name]
-        default = getattr(MAZE_DEFAULTS, field.name) if spec.default is UNSET else spec.default
+        default = COMMAND_DEFAULTS.get(field.name, getattr(MAZE_DEFAULTS, field.name))
         kind = CHOICE_TYPES.get(field.name) or {"int": int, "float": float, "str": str, "bool": bool}.get(field.type, str)
         flag = [f"--{field.name.replace('_', '-')}"] if kind is bool else []
         if field.name == "hidden":
             default = ",".join(map(str, default))
-        option = typer.Option(default, *flag, help=help_of(field.name), rich_help_panel=spec.panel,
-                              **{key: value for key, value in (("min", spec.min), ("max", spec.max)) if value is not None})
+        # the field's closed bounds (an open one, as lr > 0, is Config.validate's to check)
+        limits = {"min": field.metadata["at_least"], "max": field.metadata["at_most"]} if kind in (int, float) else {}
+        option = typer.Option(default, *flag, help=help_of(field.name), rich_help_panel=field.metadata["panel"],
+                              **{key: value for key, value in limits.items() if value is not None})
         parameters.append(inspect.Parameter(field.name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=kind))
     return parameters
 

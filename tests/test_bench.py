@@ -17,11 +17,11 @@ spec.loader.exec_module(speed)
 
 def test_update_flops_by_hand():
     # MAN, obs 2, nvec (3, 3), hidden 4: stacked layers (2, 5, 4) and (2, 4, 3)
-    agent = man.Agent(obs_dim=2, nvec=(3, 3), hidden=(4,))
+    agent = man.Agent(2, (3, 3), man.Config(hidden=(4,)))
     forward = 2 * 32 * (2 * 5 * 4 + 2 * 4 * 3)
     assert speed.update_flops(agent, 32) == 5 * forward
     # DQN, one head over 9 joint actions: layers (1, 2, 4) and (1, 4, 9); no greedy chain
-    agent = man.Agent(obs_dim=2, nvec=(3, 3), agent="dqn", hidden=(4,))
+    agent = man.Agent(2, (3, 3), man.Config(agent="dqn", hidden=(4,)))
     assert speed.update_flops(agent, 32) == 4 * 2 * 32 * (2 * 4 + 4 * 9)
 
 

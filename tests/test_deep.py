@@ -31,8 +31,8 @@ def params(agent):
 @pytest.mark.parametrize("loss", ["huber", "mse"])
 def test_man_with_one_sub_action_is_double_dqn(loss):
     """MAN, N = 1, paper target == Double DQN: same losses, same weights after several updates."""
-    kwargs = dict(obs_dim=5, nvec=(7,), hidden=(16, 16), lr=1e-2, loss=loss, seed=3)
-    mans, ddqn, dqn = (man.Agent(agent=kind, **kwargs) for kind in ("man", "ddqn", "dqn"))
+    mans, ddqn, dqn = (man.Agent(5, (7,), man.Config(agent=kind, hidden=(16, 16), lr=1e-2, loss=loss, seed=3))
+                       for kind in ("man", "ddqn", "dqn"))
     for batch in batches(5, (7,), 20):
         loss_man, loss_ddqn, loss_dqn = mans.update(batch), ddqn.update(batch), dqn.update(batch)
         assert loss_man == pytest.approx(loss_ddqn, rel=1e-6)
@@ -95,19 +95,20 @@ def stacked_like(net: man.QNetworks, reference: man.ReferenceQNetworks, grad=Fal
 
 
 def test_stacked_networks_equal_the_reference_networks():
-    """One batched matmul per layer computes exactly n separate MLPs: outputs and gradients."""
+    """One batched matmul per layer computes exactly n separate MLPs: outputs and gradients, of
+    every level at once and of one level (the chains' call)."""
     torch.manual_seed(0)
     net = man.QNetworks(obs_dim=4, nvec=(3, 5, 2), hidden=(8, 6))
     reference = reference_of(net)
     s = torch.randn(10, 4)
     a = torch.stack([torch.randint(K, (10,)) for K in (3, 5, 2)], dim=-1)
-    u = net.enrich(s, a)  # (3, 10, width)
-    q = net(u)
+    q = net(s, a)  # (3, 10, 5)
+    torch.testing.assert_close(q, reference(s, a))  # -inf past K^k in both
     weights = torch.randn(3, 10, 5)
     for k, K in enumerate(net.nvec):
-        expected = reference(k, s, a)  # (10, K^k)
+        expected = reference.level(k, reference.encode(s), a.unbind(-1))  # (10, K^k)
         torch.testing.assert_close(q[k, :, :K], expected)
-        torch.testing.assert_close(net.level(k, u[k]), expected)
+        torch.testing.assert_close(net.level(k, net.encode(s), list(a.unbind(-1))), expected)
         assert torch.isinf(q[k, :, K:]).all()  # padding outputs never win a max
         (expected * weights[k, :, :K]).sum().backward()
     sum((q[k, :, :K] * weights[k, :, :K]).sum() for k, K in enumerate(net.nvec)).backward()
@@ -123,9 +124,9 @@ def test_stacked_networks_equal_the_reference_networks():
 def test_the_stacked_enriched_state_is_enrich_of_each_level_padded():
     net = man.QNetworks(obs_dim=3, nvec=(3, 2, 4), hidden=(4,))
     s, a = torch.randn(6, 3), torch.stack([torch.randint(K, (6,)) for K in (3, 2, 4)], dim=-1)
-    u = net.enrich(s, a)
+    u = net.enrich(net.encode(s).phi, a)
     for k in range(3):
-        u_k = man.enrich(s, a, k, net.nvec)  # (6, 3 + K^1 + ... + K^{k-1})
+        u_k = man.enrich(s, a.unbind(-1), k, net.nvec)  # (6, 3 + K^1 + ... + K^{k-1})
         assert u_k.shape[1] == net.offsets[k]
         assert torch.equal(u[k, :, : net.offsets[k]], u_k) and (u[k, :, net.offsets[k]:] == 0).all()
 
@@ -134,14 +135,14 @@ def test_the_agent_chooses_and_targets_as_the_reference_code():
     """The agent's greedy chain and paper target (fast path) equal greedy_chain and
     reference_man_target on plain networks with the same weights."""
     nvec, gamma = (3, 4, 2), 0.9
-    agent = man.Agent(5, nvec, agent="man", target="paper", hidden=(16, 8), gamma=gamma, seed=1)
+    agent = man.Agent(5, nvec, man.Config(agent="man", target="paper", hidden=(16, 8), gamma=gamma, seed=1))
     with torch.no_grad():  # a target net apart from the online one
         for p in agent.q_target.parameters():
             p.add_(0.1 * torch.randn_like(p))
     online, target = reference_of(agent.q_online), reference_of(agent.q_target)
     batch = next(batches(5, nvec, 1, batch_size=64))
     s, a, r, s_next, d = (torch.as_tensor(x) for x in batch[:5])
-    assert torch.equal(agent.greedy(s_next), man.greedy_chain(online, s_next))
+    assert torch.equal(man.greedy_chain(agent.q_online, s_next), man.greedy_chain(online, s_next))
     for i in range(4):  # acting takes the same chain
         assert agent.act(batch.s_next[i], explore=False).tolist() == man.greedy_chain(online, s_next[i:i + 1])[0].tolist()
     torch.testing.assert_close(agent.targets(s, a, r, s_next, d), man.reference_man_target(online, target, r, s_next, d, gamma))
@@ -150,23 +151,23 @@ def test_the_agent_chooses_and_targets_as_the_reference_code():
 def test_enriched_state_is_one_hot_of_the_earlier_sub_actions():
     net = man.QNetworks(obs_dim=2, nvec=(3, 2, 4), hidden=(4,))
     s = torch.tensor([[0.5, -0.5]])
-    u = net.enrich(s, torch.tensor([[2, 1, 3]]))
+    u = net.enrich(net.encode(s).phi, torch.tensor([[2, 1, 3]]))
     assert u[0].tolist() == [[0.5, -0.5, 0, 0, 0, 0, 0]]  # u^1 = s
     assert u[1].tolist() == [[0.5, -0.5, 0, 0, 1, 0, 0]]  # u^2 = (s, a^1 = 2)
     assert u[2].tolist() == [[0.5, -0.5, 0, 0, 1, 0, 1]]  # u^3 = (s, a^1 = 2, a^2 = 1)
 
 
 def test_act_follows_the_greedy_chain_of_the_batched_targets():
-    agent = man.Agent(obs_dim=3, nvec=(3, 4, 2), hidden=(8,), seed=1)
+    agent = man.Agent(3, (3, 4, 2), man.Config(hidden=(8,), seed=1))
     s = torch.randn(6, 3)
-    chain = agent.greedy(s)
+    chain = man.greedy_chain(agent.q_online, s)
     for i in range(6):
         assert agent.act(s[i].numpy(), explore=False).tolist() == chain[i].tolist()
 
 
 @pytest.mark.parametrize("target", man.TARGETS)
 def test_reward_enters_every_level_except_in_the_chain_reading(target):
-    agent = man.Agent(obs_dim=3, nvec=(3, 3, 3), hidden=(8,), target=target, seed=2)
+    agent = man.Agent(3, (3, 3, 3), man.Config(hidden=(8,), target=target, seed=2))
     (batch,) = batches(3, (3, 3, 3), 1)
     s, a, r, s_next, d = (torch.as_tensor(x) for x in batch[:5])
     change = agent.targets(s, a, r + 1.0, s_next, d) - agent.targets(s, a, r, s_next, d)
@@ -175,7 +176,7 @@ def test_reward_enters_every_level_except_in_the_chain_reading(target):
 
 
 def test_dqn_acts_in_sub_actions():
-    agent = man.Agent(obs_dim=2, nvec=(3, 3, 3), agent="dqn", hidden=(8,))
+    agent = man.Agent(2, (3, 3, 3), man.Config(agent="dqn", hidden=(8,)))
     assert agent.nvec == (27,)
     action = agent.act(np.zeros(2, np.float32), explore=False)
     assert action.shape == (3,) and all(0 <= x < 3 for x in action)
@@ -208,8 +209,8 @@ def test_grouped_cnn_torsos_equal_separate_cnns():
 
 
 def test_shared_torso_has_one_cnn_and_trains_on_frames():
-    kwargs = dict(obs_dim=(4, 84, 84), nvec=(9, 2), hidden=(16,), lr=1e-3, seed=0)
-    separate, shared = man.Agent(**kwargs), man.Agent(shared_torso=True, **kwargs)
+    separate, shared = (man.Agent((4, 84, 84), (9, 2), man.Config(hidden=(16,), lr=1e-3, seed=0, shared_torso=shared))
+                        for shared in (False, True))
     count = lambda agent: sum(p.numel() for p in agent.q_online.torso.parameters())  # noqa: E731
     assert count(separate) == 2 * count(shared)
     rng = np.random.default_rng(0)
@@ -235,7 +236,7 @@ def test_joint_mask_follows_the_flat_index():
 @pytest.mark.parametrize("kind", man.AGENTS)
 def test_agents_never_act_outside_the_mask(kind):
     """In 1000 random states with random masks, greedy and exploring, every sub-action is valid."""
-    agent = man.Agent(obs_dim=5, nvec=(4, 14), agent=kind, hidden=(16,), seed=1)
+    agent = man.Agent(5, (4, 14), man.Config(agent=kind, hidden=(16,), seed=1))
     rng = np.random.default_rng(0)
     for explore, epsilon in ((False, 0.0), (True, 0.5)):
         agent.epsilon = epsilon
@@ -249,7 +250,7 @@ def test_agents_never_act_outside_the_mask(kind):
 @pytest.mark.parametrize("kind", man.AGENTS)
 def test_target_maxes_only_over_valid_next_actions(kind):
     """Masking every next action but one makes the target that action's value."""
-    agent = man.Agent(obs_dim=3, nvec=(3, 2), agent=kind, target="code", hidden=(8,), seed=2)
+    agent = man.Agent(3, (3, 2), man.Config(agent=kind, target="code", hidden=(8,), seed=2))
     (batch,) = batches(3, (3, 2), 1, batch_size=4)
     s, a, r, s_next, d = (torch.as_tensor(x) for x in batch[:5])
     a = a if kind in ("man", "branch") else man.flat_index(a, (3, 2))[:, None]
@@ -258,17 +259,17 @@ def test_target_maxes_only_over_valid_next_actions(kind):
     prefix = torch.tensor([[1, 0]]).expand(4, 2)
     with torch.no_grad():
         if kind == "man":  # code reading: u^2_{t+1} carries the transition's own a^1_t
-            q = agent.q_target(agent.q_target.enrich(s_next, a))  # (2, B, 3)
+            q = agent.q_target(s_next, a)  # (2, B, 3)
             v = torch.stack([q[0, :, 1], q[1, :, 0]], dim=-1)
-            expected = man.man_target(r, d, agent.gamma, v)
+            expected = man.man_target(r, d, agent.config.gamma, v)
         elif kind == "branch":  # each head alone: Q_1(s', 1) and Q_2(s', 0)
-            q = agent.q_target(agent.q_target.enrich(s_next, a))  # (2, B, 3)
+            q = agent.q_target(s_next, a)  # (2, B, 3)
             v = torch.stack([q[0, :, 1], q[1, :, 0]], dim=-1)
-            expected = man.branch_target(r, d, agent.gamma, v)
+            expected = man.branch_target(r, d, agent.config.gamma, v)
         else:
             flat = man.flat_index(prefix, (3, 2))[:, None]
-            q = agent.q_target(agent.q_target.enrich(s_next, flat))[0]  # (B, 6)
-            expected = (r + agent.gamma * (1 - d) * q.gather(-1, flat).squeeze(-1))[:, None]
+            q = agent.q_target(s_next, flat)[0]  # (B, 6)
+            expected = (r + agent.config.gamma * (1 - d) * q.gather(-1, flat).squeeze(-1))[:, None]
     torch.testing.assert_close(y, expected)
 
 
@@ -277,7 +278,7 @@ def test_epsilon_evaluation_is_repeatable_and_differs_from_greedy():
     import gymnasium as gym
 
     env = gym.make("man/Maze-v0", dims=2)
-    agent = man.Agent(obs_dim=4, nvec=(3, 3), hidden=(8,), seed=0)
+    agent = man.Agent(4, (3, 3), man.Config(hidden=(8,), seed=0))
     first, again = (man.evaluate(agent, env, 5, seed=7, epsilon=0.5) for _ in range(2))
     assert first == again
     assert man.evaluate(agent, env, 5, seed=7) != first
@@ -286,28 +287,28 @@ def test_epsilon_evaluation_is_repeatable_and_differs_from_greedy():
 def test_branch_heads_see_the_state_only():
     """The ``branch`` ablation: no head's values depend on the other sub-actions, so acting is
     each head's own argmax, and its target is the mean of the heads' Double-DQN values."""
-    agent = man.Agent(obs_dim=3, nvec=(3, 4, 2), agent="branch", hidden=(8, 8), seed=5)
+    agent = man.Agent(3, (3, 4, 2), man.Config(agent="branch", hidden=(8, 8), seed=5))
     s = torch.randn(32, 3)
     with torch.no_grad():
-        q = agent.q_online(agent.q_online.enrich(s, torch.zeros(32, 3, dtype=torch.long)))
-        other = agent.q_online(agent.q_online.enrich(s, torch.tensor([[2, 3, 1]]).expand(32, 3)))
+        q = agent.q_online(s, torch.zeros(32, 3, dtype=torch.long))
+        other = agent.q_online(s, torch.tensor([[2, 3, 1]]).expand(32, 3))
     torch.testing.assert_close(q, other)
-    assert agent.greedy(s).tolist() == [[int(q[k, i, :K].argmax()) for k, K in enumerate((3, 4, 2))] for i in range(32)]
-    assert agent.act(s[0].numpy(), explore=False).tolist() == agent.greedy(s[:1])[0].tolist()
+    assert man.greedy_chain(agent.q_online, s).tolist() == [[int(q[k, i, :K].argmax()) for k, K in enumerate((3, 4, 2))] for i in range(32)]
+    assert agent.act(s[0].numpy(), explore=False).tolist() == man.greedy_chain(agent.q_online, s[:1])[0].tolist()
     (batch,) = batches(3, (3, 4, 2), 1)
     s, a, r, s_next, d = (torch.as_tensor(x) for x in batch[:5])
     with torch.no_grad():
-        q_online = agent.q_online(agent.q_online.enrich(s_next, a))
-        q_target = agent.q_target(agent.q_target.enrich(s_next, a))
+        q_online = agent.q_online(s_next, a)
+        q_target = agent.q_target(s_next, a)
     v = torch.stack([man.double_q(q_online[k, :, :K], q_target[k, :, :K]) for k, K in enumerate((3, 4, 2))], dim=-1)
-    y = (r + agent.gamma * (1 - d) * v.mean(dim=-1))[:, None].expand(-1, 3)
+    y = (r + agent.config.gamma * (1 - d) * v.mean(dim=-1))[:, None].expand(-1, 3)
     torch.testing.assert_close(agent.targets(s, a, r, s_next, d), y)
 
 
 def test_shared_torso_on_flat_observations_is_the_first_hidden_layer():
     """One first layer for all heads, which every head's loss trains."""
-    separate = man.Agent(obs_dim=4, nvec=(3, 3, 3), hidden=(16, 8), seed=0)
-    shared = man.Agent(obs_dim=4, nvec=(3, 3, 3), hidden=(16, 8), shared_torso=True, seed=0)
+    separate = man.Agent(4, (3, 3, 3), man.Config(hidden=(16, 8), seed=0))
+    shared = man.Agent(4, (3, 3, 3), man.Config(hidden=(16, 8), shared_torso=True, seed=0))
     torso = shared.q_online.torso.linear
     assert (torso.in_features, torso.out_features) == (4, 16)
     assert shared.q_online.weights[0].shape == (3, 16 + 3 + 3, 8)  # φ(s) and the codes of a^1, a^2
@@ -351,7 +352,7 @@ def random_mask(rng, B, nvec):
 def perturbed_agent(kind, target, nvec, seed=0):
     """An agent whose target nets differ from its online nets, so that which net selects and
     which evaluates shows in every target. Zero (padding) weights stay zero."""
-    agent = man.Agent(obs_dim=3, nvec=nvec, agent=kind, target=target, hidden=(8, 8), seed=seed)
+    agent = man.Agent(3, nvec, man.Config(agent=kind, target=target, hidden=(8, 8), seed=seed))
     generator = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for p in agent.q_target.parameters():
@@ -386,7 +387,7 @@ def test_targets_by_hand(kind, target, masked):
     full = torch.ones(64, sum(NVEC), dtype=torch.bool)
     valid_now = torch.split(mask if masked else full, NVEC, dim=1)  # n x (B, K^k)
     valid_next = torch.split(mask_next if masked else full, NVEC, dim=1)
-    gamma, n, not_done = agent.gamma, len(NVEC), 1 - d
+    gamma, n, not_done = agent.config.gamma, len(NVEC), 1 - d
     with torch.no_grad():
         if kind in ("dqn", "ddqn"):
             joint = list(itertools.product(*(range(K) for K in NVEC)))  # flat index order
@@ -430,7 +431,7 @@ def test_the_readings_differ_on_the_same_transitions():
 
 def test_soft_target_update_follows_its_formula_after_k_updates():
     """θ⁻_k = τ θ_k + (1 − τ) θ⁻_{k−1}, computed from the online weights after each update."""
-    agent = man.Agent(obs_dim=3, nvec=(3, 2), hidden=(8,), tau=0.1, lr=0.05, seed=0)
+    agent = man.Agent(3, (3, 2), man.Config(hidden=(8,), tau=0.1, lr=0.05, seed=0))
     expected = params(agent)  # θ⁻_0 = θ_0
     for batch in batches(3, (3, 2), 5):
         agent.update(batch)
@@ -441,7 +442,7 @@ def test_soft_target_update_follows_its_formula_after_k_updates():
 
 
 def test_hard_target_copy_holds_the_weights_of_the_last_copy():
-    agent = man.Agent(obs_dim=3, nvec=(2, 2), hidden=(8,), target_update_every=3, lr=0.1)
+    agent = man.Agent(3, (2, 2), man.Config(hidden=(8,), target_update_every=3, lr=0.1))
     copied = params(agent)
     for i, batch in enumerate(batches(3, (2, 2), 7), start=1):
         agent.update(batch)
@@ -453,7 +454,7 @@ def test_hard_target_copy_holds_the_weights_of_the_last_copy():
 def test_loss_is_the_sum_over_heads_of_the_batch_mean():
     """Constant nets make every value known: Q^k(u, ·) = b^k online, c^k target (code reading,
     so that y^k = r + γ (1 − D) c^j[argmax b^j]). L = Σ_k mean_B huber(Q^k(u^k, a^k) − y^k)."""
-    agent = man.Agent(obs_dim=2, nvec=(3, 2), hidden=(4,), target="code", gamma=0.5, lr=1e-9, seed=0)
+    agent = man.Agent(2, (3, 2), man.Config(hidden=(4,), target="code", gamma=0.5, lr=1e-9, seed=0))
     online, target = ([0.0, 4.0, 1.0], [2.0, -1.0]), ([3.0, 10.0, 0.0], [6.0, 1.0])
     constant_q(agent, online, target)
     a = np.array([[0, 1], [1, 0], [2, 1]])
@@ -473,7 +474,7 @@ def test_loss_is_the_sum_over_heads_of_the_batch_mean():
 
 
 def test_no_gradient_reaches_the_target_networks():
-    agent = man.Agent(obs_dim=3, nvec=(3, 2), hidden=(8,), target="chain", seed=0)
+    agent = man.Agent(3, (3, 2), man.Config(hidden=(8,), target="chain", seed=0))
     for batch in batches(3, (3, 2), 2):
         agent.update(batch)
     assert all(p.grad is None for p in agent.q_target.parameters())
@@ -481,7 +482,7 @@ def test_no_gradient_reaches_the_target_networks():
 
 
 def test_exploration_is_uniform_per_sub_action_with_probability_epsilon():
-    agent = man.Agent(obs_dim=3, nvec=(3, 4), hidden=(8,), seed=0)
+    agent = man.Agent(3, (3, 4), man.Config(hidden=(8,), seed=0))
     obs = np.array([0.3, -0.2, 0.5], np.float32)
     greedy = agent.act(obs, explore=False)
     for epsilon in (1.0, 0.5, 0.0):
@@ -499,7 +500,7 @@ def test_exploration_is_uniform_per_sub_action_with_probability_epsilon():
 
 
 def test_joint_exploration_takes_the_whole_greedy_chain_or_a_uniform_joint_action():
-    agent = man.Agent(obs_dim=3, nvec=(3, 4), hidden=(8,), seed=0, explore="joint")
+    agent = man.Agent(3, (3, 4), man.Config(hidden=(8,), seed=0, explore="joint"))
     obs = np.array([0.3, -0.2, 0.5], np.float32)
     greedy = agent.act(obs, explore=False)
     agent.epsilon = 0.5
@@ -519,17 +520,17 @@ def test_a_flat_head_that_does_not_fit_is_refused_before_it_is_allocated():
     with pytest.raises(ValueError, match="1,000 outputs, 100,000 parameters: about 0.0 GB"):
         man.check_flat_head(1_000, 99, memory=1_999_999)
     with pytest.raises(ValueError, match="387,420,489 outputs"):  # the 18-D maze: about 1 TB
-        man.Agent(obs_dim=36, nvec=(3,) * 18, agent="dqn", hidden=(128, 128))
-    man.Agent(obs_dim=36, nvec=(3,) * 18, agent="man", hidden=(128, 128))  # 3 outputs per head
+        man.Agent(36, (3,) * 18, man.Config(agent="dqn", hidden=(128, 128)))
+    man.Agent(36, (3,) * 18, man.Config(agent="man", hidden=(128, 128)))  # 3 outputs per head
 
 
 @pytest.mark.parametrize("kind", ["man", "ddqn"])
 def test_a_compiled_update_gives_the_eager_results_within_float_rounding(kind):
     """--compile: torch.compile of the loss, forward and backward; the tolerance is float32 rounding."""
-    kwargs = dict(obs_dim=6, nvec=(3, 3), agent=kind, hidden=(16, 16), lr=1e-3, seed=2)
-    eager, compiled = man.Agent(**kwargs), man.Agent(**kwargs, compile=True)
+    eager, compiled = (man.Agent(6, (3, 3), man.Config(agent=kind, hidden=(16, 16), lr=1e-3, seed=2, compile=compile))
+                       for compile in (False, True))
     for batch in batches(6, (3, 3), 12):
         assert compiled.update(batch) == pytest.approx(eager.update(batch), rel=1e-5, abs=1e-6)
     for p_eager, p_compiled in zip(params(eager), params(compiled)):
         torch.testing.assert_close(p_compiled, p_eager, rtol=1e-5, atol=1e-6)
-    assert compiled.greedy(torch.randn(8, 6)).shape == (8, 2 if kind == "man" else 1)
+    assert man.greedy_chain(compiled.q_online, torch.randn(8, 6)).shape == (8, 2 if kind == "man" else 1)

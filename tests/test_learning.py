@@ -110,7 +110,7 @@ def deep_sparse_maze(target="paper", gamma=0.99, agent="man", seed=0) -> tuple[f
     net = result.agent.q_online
     s = torch.as_tensor(np.stack([make(start=cell).reset()[0] for cell in FAR]))
     with torch.no_grad():
-        values = net(net.enrich(s, torch.zeros((len(FAR), 2), dtype=torch.long)))[0].max(dim=-1).values  # V^1(s)
+        values = net(s, torch.zeros((len(FAR), 2), dtype=torch.long))[0].max(dim=-1).values  # V^1(s)
     return result.final.success_rate, float(values.mean())
 
 

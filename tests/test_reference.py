@@ -17,15 +17,26 @@ import man
 from test_deep import reference_of, stacked_like  # tests/ is on the path
 
 ROOT = Path(__file__).resolve().parent.parent
-ALLOWED_IMPORTS = {"copy", "math", "collections", "numpy", "torch"}  # the block's own: the standard library, numpy, torch
+ALLOWED_IMPORTS = {"copy", "math", "collections", "numpy", "torch", "gymnasium"}  # the standard library and these
+BEGIN, END = "BEGIN" + " REFERENCE", "END" + " REFERENCE"  # not written out: this file is no marker line
 
 
 def reference_block() -> str:
-    """The lines of man.py strictly between the comment line with BEGIN REFERENCE and the one with END REFERENCE."""
+    """The lines of man.py strictly between the line that says BEGIN and the one that says END, as
+    ``sed '/BEGIN/,/END/p'`` takes them (the two marker lines are comments)."""
     lines = (ROOT / "man.py").read_text().splitlines()
-    begin = next(i for i, line in enumerate(lines) if line.startswith("#") and "BEGIN REFERENCE" in line)
-    end = next(i for i, line in enumerate(lines) if line.startswith("#") and "END REFERENCE" in line)
+    begin = next(i for i, line in enumerate(lines) if BEGIN in line)
+    end = next(i for i, line in enumerate(lines) if END in line)
     return "\n".join(lines[begin + 1:end]) + "\n"
+
+
+def test_the_marker_words_stand_on_their_two_comment_lines_only_and_the_block_is_short():
+    lines = (ROOT / "man.py").read_text().splitlines()
+    marked = [line for line in lines if BEGIN in line or END in line]
+    assert len(marked) == 2 and all(line.startswith("#") for line in marked), marked
+    block = reference_block()
+    assert len(block.splitlines()) <= 350
+    compile(block, "reference.py", "exec")  # what the extraction gives is a program
 
 
 def used_before_defined(source: str) -> list[str]:
@@ -54,10 +65,11 @@ def used_before_defined(source: str) -> list[str]:
             names = globals_of(children[node.name]) - {node.name}
             for decorator in node.decorator_list:
                 names |= {n.id for n in ast.walk(decorator) if isinstance(n, ast.Name)}
-        else:
-            names = {n.id for n in ast.walk(node) if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Load)}
+        stored = {n.id for n in ast.walk(node) if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Store)}
+        if not isinstance(node, (ast.FunctionDef, ast.ClassDef)):  # its loop and comprehension variables too
+            names = {n.id for n in ast.walk(node) if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Load)} - stored
         missing += sorted(names - defined)
-        defined |= {n.id for n in ast.walk(node) if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Store)}
+        defined |= stored
         if isinstance(node, (ast.FunctionDef, ast.ClassDef)):
             defined.add(node.name)
     return missing
@@ -88,7 +100,7 @@ DRIVER = textwrap.dedent('''
 
     class NotTheProject:  # the project's own modules cannot be imported: only the paste counts
         def find_spec(self, name, path=None, target=None):
-            if name.split(".")[0] in ("man", "envs", "cli", "tabular", "_common"):
+            if name.split(".")[0] in ("man", "envs", "cli", "tabular", "_common", "harness"):
                 raise ImportError(f"{name} is the project's, not the pasted block's")
 
     sys.meta_path.insert(0, NotTheProject())
@@ -96,52 +108,50 @@ DRIVER = textwrap.dedent('''
     import torch
 
     # one thread, as in the tests' own process (conftest.py): on torch's default of one per core
-    # this loop took 104 s where one thread took 17 s, beside two training runs on the 2 cores,
-    # and ran past the 600 s timeout in the portable-kernel pass of .ci/run
+    # the loop runs some times slower beside other work on a 2-core machine
     torch.set_num_threads(1)
 
     from goal_maze import GoalMaze, greedy_success  # tests/goal_maze.py: gymnasium and numpy only
     from reference import *  # the pasted block
 
-    # every part once: both kinds of networks, every reading with and without masks, the loss, both updates
+    # every part once: both kinds of networks, every reading and baseline rule, the loss, both updates
     torch.manual_seed(0)
     nvec, B = (3, 4, 2), 8
     s, s_next = torch.randn(B, 5), torch.randn(B, 5)
     a = torch.stack([torch.randint(K, (B,)) for K in nvec], dim=-1)
     r, d = torch.randn(B), (torch.rand(B) < 0.3).float()
-    valid = [torch.rand(B, K) < 0.7 for K in nvec]
-    for v in valid:
-        v[:, 0] = True
     for shared in (False, True):
         q, q_target = (ReferenceQNetworks(5, nvec, (16, 8), shared_torso=shared) for _ in range(2))
         hard_update(q_target, q)
-        for target in TARGETS:
-            for masks in (None, valid):
-                assert reference_targets(q, q_target, s, a, r, s_next, d, 0.9, target, masks, masks).shape == (B, 3)
-            reference_loss(q, q_target, s, a, r, s_next, d, 0.9, target, "mse", valid, valid).backward()
+        for target in (*TARGETS, "branch"):
+            assert reference_targets(q, q_target, s, a, r, s_next, d, 0.9, target).shape == (B, 3)
+            reference_loss(q, q_target, s, a, r, s_next, d, 0.9, target, "mse").backward()
         soft_update(q_target, q, 0.5)
-        assert epsilon_greedy_chain(q, s[0], 0.5, np.random.default_rng(0)).shape == (3,)
-    assert (split_index(flat_index(np.array([[2, 3, 1]]), nvec), nvec) == [[2, 3, 1]]).all()
-    for tabular in (TabularMAQ((3, 3), target="chain"), TabularMAQ((3, 3), target="code"), TabularBranch((3, 3)),
-                    TabularQ((3, 3))):
+        update_target(q_target, q, 3, 0.5, every=3)
+        assert epsilon_greedy_chain(q, s[:1], 0.5, np.random.default_rng(0)).shape == (3,)
+    flat, flat_target = (ReferenceQNetworks(5, (24,), (16,)) for _ in range(2))
+    for target in ("dqn", "ddqn"):
+        assert reference_targets(flat, flat_target, s, a[:, :1], r, s_next, d, 0.9, target).shape == (B, 1)
+    for tabular in (TabularMAQ((3, 3), target="chain"), TabularMAQ((3, 3), target="code")):
         tabular.update((0,), (1, 2), 1.0, (1,), False)
         tabular.act((0,))
 
     steps, seed = int(sys.argv[1]), int(sys.argv[2])
     greedy = lambda q: lambda s: greedy_chain(q, torch.as_tensor(s)[None])[0].numpy()  # noqa: E731
-    untrained = reference_train(GoalMaze(), steps=0, seed=seed)
-    learned = reference_train(GoalMaze(), steps=steps, eps_decay_steps=steps // 2, seed=seed)
+    untrained, _ = reference_train(GoalMaze(), steps=0, seed=seed)
+    learned, curve = reference_train(GoalMaze(), steps=steps, eps_decay_steps=steps // 2, seed=seed)
+    assert all(1 <= step <= steps for step, _ in curve) and [step for step, _ in curve] == sorted(step for step, _ in curve)
     print(json.dumps({"learned": greedy_success(greedy(learned)), "untrained": greedy_success(greedy(untrained))}))
 ''')
 
 
-def paste_and_run(folder: Path, steps: int, seed: int) -> dict:
-    """The block as reference.py in ``folder``, beside corner_maze.py and the driver, run by a fresh
+def paste_and_run(folder: Path, *args) -> dict:
+    """The block as reference.py in ``folder``, beside goal_maze.py and the driver, run by a fresh
     interpreter in isolated mode (no PYTHONPATH, no user site); the driver's JSON result."""
     (folder / "reference.py").write_text(reference_block())
     (folder / "goal_maze.py").write_text((ROOT / "tests" / "goal_maze.py").read_text())
     (folder / "driver.py").write_text(DRIVER)
-    done = subprocess.run([sys.executable, "-I", "driver.py", str(steps), str(seed)], cwd=folder,
+    done = subprocess.run([sys.executable, "-I", "driver.py", *map(str, args)], cwd=folder,
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     return json.loads(done.stdout.strip().splitlines()[-1])
@@ -151,62 +161,90 @@ def paste_and_run(folder: Path, steps: int, seed: int) -> dict:
 def test_the_pasted_block_runs_alone_and_its_loop_learns_a_maze(tmp_path):
     """reference_train on goal_maze.GoalMaze (+1 at the target only), 4,000 steps: the greedy
     chain succeeds from the start cells; the same networks untrained (the control) do not.
-    Measured over seeds 0–4 and four kernel paths (bench/learning_spread.py): 0.83 to 1.00
-    learned, 0.00 to 0.08 untrained."""
-    result = paste_and_run(tmp_path, 4_000, seed=0)
+    Measured over seeds 0-4 and four kernel paths (bench/learning_spread.py): 0.83 to 1.00
+    learned, 0.00 to 0.08 untrained. That the maze needs the bootstrap success cannot show: a
+    myopic agent's values at the target's neighbours generalise, and γ 0 succeeded 0.33 to 0.81
+    of the time; test_learning.py's sparse maze shows it by the far cells' values."""
+    result = paste_and_run(tmp_path, 4_000, 0)
     assert result["learned"] >= 0.75, result
     assert result["untrained"] <= 0.3, result
+
+
+@pytest.mark.learning
+def test_the_pasted_block_alone_runs_its_lesson_and_prints_a_rising_curve(tmp_path):
+    """``python reference.py``: the lesson's grid, from the random burn-in's return to near the
+    best (about -3.9 over the random starts; ε 0.1 costs some). Measured over seeds 0-4 and four
+    kernel paths (bench/learning_spread.py), the first 1,000 steps' mean return -28.6 to -21.7 and
+    the last's -5.0 to -4.6 (every path the same digits)."""
+    (tmp_path / "reference.py").write_text(reference_block())
+    done = subprocess.run([sys.executable, "-I", "reference.py"], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    rows = [line.split() for line in done.stdout.splitlines()[1:]]
+    steps, returns = [int(row[0]) for row in rows], [float(row[1]) for row in rows]
+    assert steps == [1_000, 2_000, 3_000, 4_000, 5_000, 6_000]
+    assert returns[0] <= -15 and returns[-1] >= -6.5, returns
+
+
+def lesson_returns(seed=0) -> list[float]:
+    """The lesson's curve as ``python reference.py`` prints it, at any seed: the mean return of the
+    episodes that ended in each 1,000 steps."""
+    _, curve = man.reference_train(man.Grid(), steps=6_000, eps_decay_steps=2_000, seed=seed)
+    return [float(np.mean([ret for step, ret in curve if end - 1_000 < step <= end])) for end in range(1_000, 6_001, 1_000)]
+
+
+def test_the_loop_takes_any_multidiscrete_start_and_refuses_other_spaces_in_one_sentence():
+    """The lesson's grid has start = (-1, -1): the env receives -1, 0, +1, never 2 (checked here by
+    an env that records them); a Discrete action or a (2, 2) observation is one clear ValueError."""
+    import gymnasium as gym
+
+    class Recorded(man.Grid):
+        seen = set()
+
+        def step(self, a):
+            Recorded.seen.update(int(x) for x in a)
+            return super().step(a)
+
+    man.reference_train(Recorded(), steps=300, learning_starts=100)
+    assert Recorded.seen == {-1, 0, 1}
+
+    class Spaces(man.Grid):
+        def __init__(self, obs, action):
+            self.observation_space, self.action_space = obs, action
+
+    box = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    for obs, action in ((box, gym.spaces.Discrete(9)), (gym.spaces.Box(-1.0, 1.0, (2, 2), np.float32), man.Grid.action_space)):
+        with pytest.raises(ValueError, match="flat Box observation and a flat MultiDiscrete action, not") as error:
+            man.reference_train(Spaces(obs, action), steps=1)
+        assert "\n" not in str(error.value)
 
 
 # -- the fast path computes what the reference computes ------------------------------------
 
 
-def masked_batch(nvec, batch_size=32, seed=0):
-    """A batch of 5-dimensional observations with masks of s and s' (at least one valid action per level)."""
-    rng = np.random.default_rng(seed)
-    masks = []
-    for _ in range(2):
-        mask = rng.random((batch_size, sum(nvec))) < 0.6
-        for offset in np.cumsum([0, *nvec[:-1]]):
-            mask[:, offset] = True
-        masks.append(mask)
-    return man.Batch(rng.normal(size=(batch_size, 5)).astype(np.float32),
-                     np.stack([rng.integers(K, size=batch_size) for K in nvec], axis=-1),
-                     rng.normal(size=batch_size).astype(np.float32), rng.normal(size=(batch_size, 5)).astype(np.float32),
-                     (rng.random(batch_size) < 0.2).astype(np.float32), *masks)
-
-
-def per_level(mask, nvec):
-    return None if mask is None else list(torch.split(torch.as_tensor(mask), nvec, dim=-1))
-
-
 @pytest.mark.parametrize("shared", [False, True], ids=["own torsos", "shared torso"])
-@pytest.mark.parametrize("masks", [False, True], ids=["no masks", "masks"])
 @pytest.mark.parametrize("target", man.TARGETS)
-def test_the_agent_computes_the_reference_outputs_targets_loss_gradient_and_update(target, masks, shared):
+def test_the_agent_on_its_stacked_networks_computes_what_the_reference_networks_do(target, shared):
+    """The agent runs the block's functions on QNetworks; the same functions on ReferenceQNetworks
+    with the same weights give the same outputs, targets, loss, gradient and update. (The masks
+    are held by the hand-computed targets of test_deep.py.)"""
     nvec, gamma, tau, lr = (3, 4, 2), 0.9, 0.1, 1e-2
-    agent = man.Agent(5, nvec, agent="man", target=target, hidden=(16, 8), lr=lr, gamma=gamma, tau=tau, seed=1,
-                      shared_torso=shared, loss="huber")
+    agent = man.Agent(5, nvec, man.Config(target=target, hidden=(16, 8), lr=lr, gamma=gamma, tau=tau, seed=1,
+                                          shared_torso=shared, loss="huber"))
     with torch.no_grad():  # a target net apart from the online one
         for p in agent.q_target.parameters():
             p.add_(0.1 * torch.randn_like(p))
     online, offline = man_reference(agent)
-    batch = masked_batch(nvec)
-    if not masks:
-        batch = batch._replace(mask=None, mask_next=None)
+    rng = np.random.default_rng(0)
+    batch = man.Batch(rng.normal(size=(32, 5)).astype(np.float32), np.stack([rng.integers(K, size=32) for K in nvec], -1),
+                      rng.normal(size=32).astype(np.float32), rng.normal(size=(32, 5)).astype(np.float32),
+                      (rng.random(32) < 0.2).astype(np.float32))
     s, a, r, s_next, d = (torch.as_tensor(x) for x in batch[:5])
-    mask, mask_next = (None if m is None else torch.as_tensor(m) for m in batch[5:])
-    valid, valid_next = per_level(batch.mask, nvec), per_level(batch.mask_next, nvec)
-    # outputs
-    q = agent.q_online(agent.q_online.enrich(s, a))
-    for k, K in enumerate(nvec):
-        torch.testing.assert_close(q[k, :, :K], online(k, s, a))
-    # targets
-    y = man.reference_targets(online, offline, s, a, r, s_next, d, gamma, target, valid, valid_next)
-    torch.testing.assert_close(agent.targets(s, a, r, s_next, d, mask, mask_next), y)
-    # the loss and its gradient
-    loss = agent.td_loss(s, a, r, s_next, d, mask, mask_next)
-    reference_loss = man.reference_loss(online, offline, s, a, r, s_next, d, gamma, target, "huber", valid, valid_next)
+    torch.testing.assert_close(agent.q_online(s, a), online(s, a))  # -inf past K^k in both
+    y = man.reference_targets(online, offline, s, a, r, s_next, d, gamma, target)
+    torch.testing.assert_close(agent.targets(s, a, r, s_next, d), y)
+    loss = agent.loss(s, a, r, s_next, d)
+    reference_loss = man.reference_loss(online, offline, s, a, r, s_next, d, gamma, target, "huber")
     torch.testing.assert_close(loss, reference_loss)
     loss.backward()
     reference_loss.backward()
@@ -217,9 +255,9 @@ def test_the_agent_computes_the_reference_outputs_targets_loss_gradient_and_upda
     online.zero_grad()
     agent.update(batch)
     optimizer = torch.optim.Adam(online.parameters(), lr=lr)
-    man.reference_loss(online, offline, s, a, r, s_next, d, gamma, target, "huber", valid, valid_next).backward()
+    man.reference_loss(online, offline, s, a, r, s_next, d, gamma, target, "huber").backward()
     optimizer.step()
-    man.soft_update(offline, online, tau)
+    man.update_target(offline, online, 1, tau)
     for mine, theirs in ((agent.q_online, online), (agent.q_target, offline)):  # the weights, padding left out
         for a_, b_ in zip(reference_of(mine).parameters(), theirs.parameters()):
             torch.testing.assert_close(a_.detach(), b_.detach(), atol=1e-6, rtol=1e-5)
@@ -229,9 +267,11 @@ def man_reference(agent):
     return reference_of(agent.q_online), reference_of(agent.q_target)
 
 
-def test_the_hard_update_is_a_copy_of_the_online_networks():
+def test_the_hard_update_is_a_copy_of_the_online_networks_every_c_updates_only():
     online, target = (man.ReferenceQNetworks(3, (2, 2), (4,)) for _ in range(2))
-    man.hard_update(target, online)
+    man.update_target(target, online, 5, tau=0.5, every=3)  # not a multiple of 3: nothing
+    assert not any(torch.equal(a, b) for a, b in zip(target.parameters(), online.parameters()))
+    man.update_target(target, online, 6, tau=0.5, every=3)
     assert all(torch.equal(a, b) for a, b in zip(target.parameters(), online.parameters()))
 
 
@@ -250,16 +290,27 @@ class Draws:
 
 def test_a_random_sub_action_enters_the_enriched_state_of_the_later_greedy_ones():
     """a^1 drawn at random, a^2 greedy: a^2 = argmax Q^2(s, a^1), for a^1's own value, in the
-    agent's acting (its ε draws forced), in its chain, and in the reference's ε-greedy chain."""
-    agent = man.Agent(4, (3, 5), agent="man", hidden=(16,), seed=5)
+    agent's acting (its ε draws forced) and in the ε-greedy chain on the reference networks."""
+    agent = man.Agent(4, (3, 5), man.Config(hidden=(16,), seed=5))
     reference = reference_of(agent.q_online)
     s = torch.randn(1, 4, generator=torch.Generator().manual_seed(0))
     seconds = []
     for a1 in range(3):
-        a2 = int(reference(1, s, torch.tensor([[a1, 0]])).argmax())  # Q^2 at u^2 = (s, a^1)
+        a2 = int(reference(s, torch.tensor([[a1, 0]]))[1].argmax())  # Q^2 at u^2 = (s, a^1)
         seconds.append(a2)
-        assert agent.chain(s, explored=lambda k: a1 if k == 0 else None).tolist() == [[a1, a2]]
         agent.rng, agent.epsilon = Draws([0.0, 0.99], a1), 0.5  # explore a^1 (0.0 < ε), not a^2
         assert agent.act(s[0].numpy()).tolist() == [a1, a2]
-        assert man.epsilon_greedy_chain(reference, s[0], 0.5, Draws([0.0, 0.99], a1)).tolist() == [a1, a2]
+        assert man.epsilon_greedy_chain(reference, s, 0.5, Draws([0.0, 0.99], a1)).tolist() == [a1, a2]
     assert len(set(seconds)) > 1  # the test can fail: the greedy a^2 depends on a^1 here
+
+
+def test_the_loop_copies_the_target_networks_every_c_updates_when_asked():
+    """target_update_every = 1 copies θ into θ⁻ after every update: the same networks as the soft
+    update with τ = 1 (θ⁻ + 1 (θ − θ⁻), equal up to rounding); the soft update with τ = 0.01 (the
+    control) trains others."""
+    runs = {name: man.reference_train(man.Grid(), steps=200, learning_starts=50, **settings)[0]
+            for name, settings in (("copy", dict(target_update_every=1, tau=0.01)), ("tau 1", dict(tau=1.0)),
+                                   ("tau 0.01", dict(tau=0.01)))}
+    for p, q in zip(runs["copy"].parameters(), runs["tau 1"].parameters()):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+    assert not all(torch.allclose(p, q) for p, q in zip(runs["copy"].parameters(), runs["tau 0.01"].parameters()))

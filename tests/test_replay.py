@@ -77,7 +77,7 @@ def test_a_terminal_next_state_with_no_valid_action_gives_the_reward_as_target()
     assert batch.mask_next.all()
     for kind in man.AGENTS:
         for target in man.TARGETS if kind == "man" else ("paper",):
-            agent = man.Agent(obs_dim=3, nvec=nvec, agent=kind, target=target, hidden=(8,), seed=0)
+            agent = man.Agent(3, nvec, man.Config(agent=kind, target=target, hidden=(8,), seed=0))
             s, a, r, s_next, d, mask, mask_next = (torch.as_tensor(x) for x in batch)
             a = a if kind in ("man", "branch") else man.flat_index(a, nvec)[:, None]
             y = agent.targets(s, a, r, s_next, d, mask, mask_next)

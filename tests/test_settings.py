@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import re
 import sys
 import textwrap
 from pathlib import Path
 
+import pytest
 import typer
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -97,6 +99,34 @@ def test_compare_options_named_for_a_field_carry_its_help():
         assert " ".join(options[name].help.split()).startswith(docs[name]), name
     assert all(agent in options["agents"].help for agent in man.AGENTS)
     assert all(target in options["targets"].help for target in man.TARGETS)
+
+
+def test_each_options_panel_and_bounds_are_its_fields_setting():
+    """man.setting declares a field's panel and bounds once: --help groups the option by it and its
+    parser refuses what Config.validate refuses (by hand: --steps is a Run option of at least 1,
+    --gamma an Algorithm option in [0, 1])."""
+    options = {param.name: param for param in command("train").params}
+    for field in dataclasses.fields(man.Config):
+        option, meta = options[field.name], field.metadata
+        assert option.rich_help_panel == meta["panel"], field.name
+        if field.type in ("int", "float"):
+            assert (getattr(option.type, "min", None), getattr(option.type, "max", None)) == (meta["at_least"], meta["at_most"])
+    assert (options["steps"].rich_help_panel, options["steps"].type.min) == ("Run", 1)
+    assert (options["gamma"].rich_help_panel, options["gamma"].type.min, options["gamma"].type.max) == ("Algorithm", 0, 1)
+    for name, bad, said in (("steps", 0, "steps must be at least 1, not 0"), ("gamma", 1.5, "gamma must be in [0, 1], not 1.5"),
+                            ("tau", 0.0, "tau must be in (0, 1], not 0.0"), ("lr", 0.0, "lr must be positive, not 0.0"),
+                            ("hidden", (8, 0), "hidden must be at least 1, not (8, 0)")):
+        with pytest.raises(ValueError, match=re.escape(said)):
+            man.Config(**{name: bad}).validate()
+
+
+def test_the_agent_is_made_from_a_config_and_has_no_defaults_of_its_own():
+    """man.Agent(obs_dim, nvec) trains what man.Config() describes: its learning rate, γ and heads."""
+    agent = man.Agent(4, (3, 3))
+    assert agent.config == man.Config()
+    assert agent.optimizer.param_groups[0]["lr"] == man.Config().lr == 1e-4
+    assert [w.shape[-1] for w in agent.q_online.weights[:-1]] == list(man.Config().hidden)
+    assert man.Agent(4, (3, 3), man.Config(lr=0.5)).optimizer.param_groups[0]["lr"] == 0.5
 
 
 def write_readme():

@@ -153,7 +153,7 @@ class Recorder(gym.Wrapper):
 
 
 def test_evaluation_episodes_differ_from_each_other_and_repeat_from_one_evaluation_to_the_next():
-    agent = man.Agent(obs_dim=4, nvec=(3, 3), hidden=(8,), seed=0)
+    agent = man.Agent(4, (3, 3), man.Config(hidden=(8,), seed=0))
     env = Recorder(envs.MazeEnv(2))
     first = man.evaluate(agent, env, 20, seed=100)
     starts = [tuple(episode[0]) for episode in env.episodes]
@@ -174,7 +174,7 @@ def test_an_evaluation_of_min_steps_plays_whole_episodes_until_that_many_steps()
 
 
 def test_evaluation_is_greedy_whatever_the_training_epsilon():
-    agent = man.Agent(obs_dim=4, nvec=(3, 3), hidden=(8,), seed=0)
+    agent = man.Agent(4, (3, 3), man.Config(hidden=(8,), seed=0))
     agent.epsilon = 1.0  # as at the start of training
 
     class Check(gym.Wrapper):
@@ -214,7 +214,7 @@ class MaskedEnv(gym.Env):
 
 
 def test_evaluation_and_training_act_within_the_env_mask():
-    agent = man.Agent(obs_dim=2, nvec=(3, 2), hidden=(8,), seed=0)
+    agent = man.Agent(2, (3, 2), man.Config(hidden=(8,), seed=0))
     man.evaluate(agent, MaskedEnv(), 6, seed=0)  # 30 greedy steps: the env refuses any other action
     man.evaluate(agent, MaskedEnv(), 6, seed=0, epsilon=0.5)
     trainer = man.Trainer(MaskedEnv(), man.Config(steps=60, learning_starts=20, eval_episodes=2, hidden=(8,)),
