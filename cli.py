@@ -17,6 +17,7 @@ import signal
 import sys
 import threading
 
+
 # Ctrl-C in the seconds it takes to import torch: a one-line exit, not a traceback. The
 # handler of the importing program comes back once the imports are done (the last lines of
 # this block); 'man train' then has its own, which checkpoints.
@@ -46,16 +47,29 @@ from typer.core import TyperGroup
 
 import man
 from harness.cluster import run_jobs_on_ray, with_absolute_paths
-from harness.display import console, evaluation_rows, say_other_machine, summary_table
+from harness.display import console, counted, evaluation_rows, install_narrow_help, say_other_machine, summary_table
 from harness.environments import env_title
 from harness.errors import fail
 from harness.figures import draw_comparison, find_runs
 from harness.jobs import Job, as_resumed, check_replay_memory, finished_run, run_jobs
 from harness.machine import PORTABLE_KERNELS, asks_for_portable_kernels, on_portable_kernels
 from harness.report import TABLE_I_EPISODES, table_i
-from harness.runfolder import WEIGHTS, evaluation_env, load, open_run  # load: cli.load, the Python API
-from harness.settings import (ATARI, BOX, MAZE, RUN, ALGORITHM, Observations, Policies, Presets, Rewards, help_of,
-                              option_value, run_settings, with_config_options)
+from harness.runfolder import WEIGHTS, RunFolder, evaluation_env, load, open_run  # load: cli.load, the Python API
+from harness.settings import (
+    ALGORITHM,
+    ATARI,
+    BOX,
+    MAZE,
+    RUN,
+    Observations,
+    Policies,
+    Presets,
+    Rewards,
+    help_of,
+    option_value,
+    run_settings,
+    with_config_options,
+)
 from harness.train import run, stop_signals
 
 if _STARTING:
@@ -83,6 +97,7 @@ class OneLineErrors(TyperGroup):
         sys.exit(code if isinstance(code, int) else 0)
 
 
+install_narrow_help()
 app = typer.Typer(cls=OneLineErrors, no_args_is_help=True, add_completion=False, rich_markup_mode="markdown",
                   help="Multi-Action Networks (MAN) learning: train and evaluate agents.")
 
@@ -123,31 +138,67 @@ TRAIN_EXAMPLES = """**Examples**
 @with_config_options(after="bins")  # then one option per man.Config field: its name, default and help
 def train(
     ctx: typer.Context,
-    env: str = typer.Argument(None, metavar="ENV", show_default=False, help="maze, stack, atari, or any gymnasium id; 'module:Env-v0' imports module first. Not with --resume."),
+    env: str = typer.Argument(
+        None, metavar="ENV", show_default=False,
+        help="maze, stack, atari, or any gymnasium id; 'module:Env-v0' imports module first. Not with --resume."),
     dims: int = typer.Option(2, min=1, help="Maze dimensions N (3^N joint actions).", rich_help_panel=MAZE),
     size: int = typer.Option(20, min=2, help="Cells per maze axis.", rich_help_panel=MAZE),
     max_steps: int = typer.Option(40, min=1, help="Maze episode length (truncation).", rich_help_panel=MAZE),
-    obs: Observations = typer.Option("relative", help="Maze observation: 'paper' (position, target), or 'relative', which adds target − position (README: 'Environments'). --preset paper: paper.", rich_help_panel=MAZE),
-    reward: Rewards = typer.Option("distance", help="Maze reward: 'distance' (the paper's shaping) or 'sparse' (+100 at the target, −10 off the grid, 0 otherwise).", rich_help_panel=MAZE),
-    max_moving: int = typer.Option(None, min=1, help="Maze: at most this many axes may move in one step; a joint action that moves more is illegal (−10, episode over). Couples the sub-actions (README: 'Environments'). Default: no limit.", rich_help_panel=MAZE),
+    obs: Observations = typer.Option(
+        "relative", rich_help_panel=MAZE,
+        help="Maze observation: 'paper' (position, target), or 'relative', which adds target − position "
+             "(docs/environments.md). --preset paper: paper."),
+    reward: Rewards = typer.Option(
+        "distance", rich_help_panel=MAZE,
+        help="Maze reward: 'distance' (the paper's shaping) or 'sparse' (+100 at the target, −10 off the grid, 0 "
+             "otherwise)."),
+    max_moving: int = typer.Option(
+        None, min=1, rich_help_panel=MAZE,
+        help="Maze: at most this many axes may move in one step; a joint action that moves more is illegal (−10, "
+             "episode over). Couples the sub-actions (docs/environments.md). Default: no limit."),
     game: str = typer.Option("Boxing", help="Atari game: one of Table I's 12, or any ALE game.", rich_help_panel=ATARI),
-    bins: int = typer.Option(None, min=2, help="Discretise each dimension of the env's Box action into this many evenly spaced values, ends included (the locomotion benchmark: 5); trains with the locomotion defaults (README: 'Environments').", rich_help_panel=BOX, show_default=False),
-    preset: Presets = typer.Option("default", help="Maze only. 'paper': the paper's 256-512-256 nets, MSE, γ 0.99, 10k burn-in and observation; options given beside it win.", rich_help_panel=ALGORITHM),
-    threads: int = typer.Option(1, min=1, help="torch CPU threads (1 is fastest for these small nets; a run alone with a large head, DQN's 15,625 outputs on HalfCheetah, goes 1.5 times as fast on 2).", rich_help_panel=RUN),
-    portable_kernels: bool = typer.Option(False, "--portable-kernels", help="Run on the CPU kernels that every x86-64 CPU has (torch without its vector kernels, MKL's COMPATIBLE path), so that a seed gives the same run on any of them; runs take 1.3 to 2 times as long (README: 'Reproducibility').", rich_help_panel=RUN),
-    keep_checkpoint: bool = typer.Option(None, "--keep-checkpoint/--drop-checkpoint", help="Keep checkpoint.pt once the run is done, so that --resume --steps can lengthen it (default: kept, except for atari, whose replay makes it 7 GB).", rich_help_panel=RUN, show_default=False),
-    resume: Path = typer.Option(None, help="Continue this run folder from its checkpoint; only --steps (raised), --threads, --quiet, --log-every and --keep-checkpoint/--drop-checkpoint may be given beside it.", rich_help_panel=RUN),
+    bins: int = typer.Option(
+        None, min=2, rich_help_panel=BOX, show_default=False,
+        help="Discretise each dimension of the env's Box action into this many evenly spaced values, ends included "
+             "(the locomotion benchmark: 5); trains with the locomotion defaults (docs/environments.md)."),
+    preset: Presets = typer.Option(
+        "default", rich_help_panel=ALGORITHM,
+        help="Maze only. 'paper': the paper's 256-512-256 nets, MSE, γ 0.99, 10k burn-in and observation; options "
+             "given beside it win."),
+    threads: int = typer.Option(
+        1, min=1, rich_help_panel=RUN,
+        help="torch CPU threads (1 is fastest for these small nets; a run alone with a large head, DQN's 15,625 "
+             "outputs on HalfCheetah, goes 1.5 times as fast on 2)."),
+    portable_kernels: bool = typer.Option(
+        False, "--portable-kernels", rich_help_panel=RUN,
+        help="Run on the CPU kernels that every x86-64 CPU has (torch without its vector kernels, MKL's COMPATIBLE "
+             "path), so that a seed gives the same run on any of them; runs take 1.3 to 2 times as long "
+             "(docs/reproducibility.md)."),
+    keep_checkpoint: bool = typer.Option(
+        None, "--keep-checkpoint/--drop-checkpoint", rich_help_panel=RUN, show_default=False,
+        help="Keep checkpoint.pt once the run is done, so that --resume --steps can lengthen it (default: kept, "
+             "except for atari, whose replay makes it 7 GB)."),
+    resume: Path = typer.Option(
+        None, rich_help_panel=RUN,
+        help="Continue this run folder from its checkpoint; only --steps (raised), --threads, --quiet, --log-every "
+             "and --keep-checkpoint/--drop-checkpoint may be given beside it."),
     out: Path = typer.Option(None, help="Run folder (default: runs/ENV-AGENT-TIME).", rich_help_panel=RUN),
     force: bool = typer.Option(False, "--force", help="Overwrite the run in --out.", rich_help_panel=RUN),
     quiet: bool = typer.Option(False, "--quiet", help="Print only the summary.", rich_help_panel=RUN),
-    log_every: float = typer.Option(30.0, min=1.0, help="Where stdout is not a terminal (nohup, a redirect, a batch job): a progress line every that many seconds.", rich_help_panel=RUN),
-    tensorboard: bool = typer.Option(False, "--tensorboard", help="Also log to RUN_DIR/tensorboard/ (the tensorboard extra): the CSVs' columns, loss, ε and steps/s; 'tensorboard --logdir runs' shows every run.", rich_help_panel=RUN),
+    log_every: float = typer.Option(
+        30.0, min=1.0, rich_help_panel=RUN,
+        help="Where stdout is not a terminal (nohup, a redirect, a batch job): a progress line every that many "
+             "seconds."),
+    tensorboard: bool = typer.Option(
+        False, "--tensorboard", rich_help_panel=RUN,
+        help="Also log to RUN_DIR/tensorboard/ (the tensorboard extra): the CSVs' columns, loss, ε and steps/s; "
+             "'tensorboard --logdir runs' shows every run."),
     **settings,
 ):
-    """Train an agent on an env; writes a run folder (README: 'The run folder').
+    """Train an agent on an env; writes a run folder (docs/runs.md).
 
     The defaults shown are the maze's; stack and atari train with the paper's settings for them,
-    any other env with man.Config's, unless an option is given (README: 'Environments').
+    any other env with man.Config's, unless an option is given (docs/environments.md).
     """
     given = {name for name in ctx.params if ctx.get_parameter_source(name).name != "DEFAULT"}
     run(ctx.params, given, stop_signals(ctx))
@@ -159,12 +210,20 @@ def train(
 
 @app.command("eval")
 def eval_run(
-    run_dir: Path = typer.Argument(..., metavar="RUN_DIR", show_default=False, help="A run folder written by 'man train'."),
+    run_dir: Path = typer.Argument(
+        ..., metavar="RUN_DIR", show_default=False,
+        help="A run folder written by 'man train'."),
     episodes: int = typer.Option(None, min=1, help="Episodes (default: the run's --eval-episodes)."),
-    seed: int = typer.Option(None, min=0, help="Seed of episode 0 (default: the run's evaluation seed, which repeats its final evaluation)."),
-    policy: Policies = typer.Option("final", help="The weights: 'final' (model.pt) or 'best' (best.pt, those of the run's best evaluation)."),
+    seed: int = typer.Option(
+        None, min=0,
+        help="Seed of episode 0 (default: the run's evaluation seed, which repeats its final evaluation)."),
+    policy: Policies = typer.Option(
+        "final",
+        help="The weights: 'final' (model.pt) or 'best' (best.pt, those of the run's best evaluation)."),
     device: str = typer.Option("cpu", help="cpu, cuda or auto."),
-    save_images: bool = typer.Option(False, "--save-images", help="Write the last frame of each episode to RUN_DIR/images/ (envs that render rgb_array)."),
+    save_images: bool = typer.Option(
+        False, "--save-images",
+        help="Write the last frame of each episode to RUN_DIR/images/ (envs that render rgb_array)."),
 ):
     """Rebuild a run's env and agent, load its weights and play evaluation episodes."""
     torch.set_num_threads(1)  # the fastest for these small nets, as in 'man train'
@@ -190,7 +249,8 @@ def eval_run(
     evaluation = man.evaluate(agent, env, episodes, config.eval_seed if seed is None else seed, config.eval_epsilon,
                               episode_end=save_image if save_images else None, min_steps=min_steps)
     how = "greedy evaluation" if config.eval_epsilon == 0 else "evaluation"
-    console.print(summary_table(f"{config.agent.upper()} on {env_title(record['env'], record['env_kwargs'])}: {how} of {WEIGHTS[option_value(policy)]}", {
+    console.print(summary_table(f"{config.agent.upper()} on {env_title(record['env'], record['env_kwargs'])}: {how} of "
+                                f"{WEIGHTS[option_value(policy)]}", {
         "run folder": str(run_dir), **evaluation_rows(evaluation, config.eval_epsilon),
         **({"images": f"{evaluation.episodes} PNG in {images}"} if save_images else {}),
     }))
@@ -198,15 +258,20 @@ def eval_run(
 
 @app.command()
 def report(
-    run_dirs: list[Path] = typer.Argument(..., metavar="RUN_DIR...", show_default=False, help="Run folders of 'man train atari'."),
-    policy: Policies = typer.Option("best", help="The weights scored: 'best' (best.pt, the run's best evaluation during training, as van Hasselt et al. report) or 'final' (model.pt)."),
+    run_dirs: list[Path] = typer.Argument(
+        ..., metavar="RUN_DIR...", show_default=False,
+        help="Run folders of 'man train atari'."),
+    policy: Policies = typer.Option(
+        "best",
+        help="The weights scored: 'best' (best.pt, the run's best evaluation during training, as van Hasselt et al. "
+             "report) or 'final' (model.pt)."),
     episodes: int = typer.Option(TABLE_I_EPISODES, min=1, help="Fresh evaluation episodes per run (Table I: 100)."),
     device: str = typer.Option("auto", help="auto, cpu or cuda."),
     csv_out: Path = typer.Option(None, "--csv", help="Also write the table as CSV."),
 ):
     """Table I: our human-normalised Atari scores beside the paper's DQN, DDQN and MAN.
 
-    Each run is scored afresh under Table I's evaluation (README: 'Atari'); runs that differ in
+    Each run is scored afresh under Table I's evaluation (docs/atari.md); runs that differ in
     a setting other than the game and the seed get columns of their own.
     """
     table_i(run_dirs, option_value(policy), episodes, device, csv_out)
@@ -218,7 +283,8 @@ def report(
 
 # the options of 'man compare' that name a grid axis; every other 'man train' option given to
 # it goes to every run unchanged
-COMPARE_OWNS = ("env", "agent", "target", "seed", "dims", "game", "lr", "steps", "out", "force", "quiet", "resume", "ray")
+COMPARE_OWNS = ("env", "agent", "target", "seed", "dims", "game", "lr", "steps", "out", "force", "quiet", "resume",
+                "ray")
 
 
 def comma_list(text: str | None, kind, option: str) -> list | None:
@@ -278,20 +344,30 @@ def compare(
     ctx: typer.Context,
     env: str = typer.Argument(..., metavar="ENV", show_default=False, help="maze, stack, atari, or any gymnasium id."),
     agents: str = typer.Option("man,dqn,ddqn", help=f"Agents, comma-separated: {', '.join(man.AGENTS)}."),
-    targets: str = typer.Option(None, help=f"MAN's target readings, comma-separated: {', '.join(man.TARGETS)} (default: paper); the other agents have one."),
+    targets: str = typer.Option(
+        None,
+        help=f"MAN's target readings, comma-separated: {', '.join(man.TARGETS)} (default: paper); the other agents "
+             "have one."),
     seeds: int = typer.Option(3, min=1, help="Seeds 0..N-1 of every pairing."),
     dims: str = typer.Option(None, help="Maze dimensions, comma-separated (maze only)."),
     game: str = typer.Option(None, help="Atari games, comma-separated (atari only)."),
     lr: str = typer.Option(None, help=f"{help_of('lr')} Comma-separated: a sweep (default: the env's)."),
     steps: int = typer.Option(None, min=1, help=f"{help_of('steps')} Of every run (default: the env's)."),
-    sweep: list[str] = typer.Option(None, metavar="OPTION=V1,V2", help="Run every value of this 'man train' option, e.g. gamma=0.5,0.99 (repeatable: every combination)."),
+    sweep: list[str] = typer.Option(
+        None, metavar="OPTION=V1,V2",
+        help="Run every value of this 'man train' option, e.g. gamma=0.5,0.99 (repeatable: every combination)."),
     jobs: int = typer.Option(os.cpu_count() or 1, min=1, help="Runs at once, one process each (default: the cores)."),
     out: Path = typer.Option(None, help="Folder of the runs, figures and summary (default: runs/compare-ENV)."),
     force: bool = typer.Option(False, "--force", help="Run again the runs that DIR already holds."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
-    ray_address: str = typer.Option(None, "--ray", metavar="ADDRESS", help="Run every pairing as a Ray task (the ray extra): 'local' starts Ray here; 'auto' or an address joins a cluster, whose nodes must share --out (README: 'Comparisons on a cluster')."),
+    ray_address: str = typer.Option(
+        None, "--ray", metavar="ADDRESS",
+        help="Run every pairing as a Ray task (the ray extra): 'local' starts Ray here; 'auto' or an address joins a"
+             " cluster, whose nodes must share --out (docs/compare.md)."),
     cpus_per_run: float = typer.Option(1.0, min=0.0, help="--ray: the CPUs each run asks Ray for."),
-    gpus_per_run: float = typer.Option(0.0, min=0.0, help="--ray: the GPUs each run asks Ray for (fractions share one)."),
+    gpus_per_run: float = typer.Option(
+        0.0, min=0.0,
+        help="--ray: the GPUs each run asks Ray for (fractions share one)."),
 ):
     """Run every pairing of agents, seeds, dimensions and learning rates as ordinary run folders
     under --out, in parallel; then draw the figures and the summary table ('man plot').
@@ -311,7 +387,8 @@ def compare(
     for name in target_list or ():
         if name not in man.TARGETS:
             fail(f"--targets: unknown target {name!r}; choose from {', '.join(man.TARGETS)}")
-    dims_list, game_list, lr_list = comma_list(dims, int, "--dims"), comma_list(game, str, "--game"), comma_list(lr, float, "--lr")
+    dims_list, game_list, lr_list = comma_list(dims, int,
+                                               "--dims"), comma_list(game, str, "--game"), comma_list(lr, float, "--lr")
     if dims_list is not None and env != "maze":
         fail("--dims only applies to 'man compare maze'")
     if game_list is not None and env != "atari":
@@ -322,7 +399,8 @@ def compare(
     grid = [(d, g, a, t, rate, values, s)
             for d, g, a in itertools.product(dims_list or [None], game_list or [None], agent_list)
             for t in (target_list or [None] if a == "man" else [None])
-            for rate, values, s in itertools.product(lr_list or [None], itertools.product(*swept.values()), range(seeds))]
+            for rate, values,
+            s in itertools.product(lr_list or [None], itertools.product(*swept.values()), range(seeds))]
     jobs_all = []
     for d, g, a, t, rate, values, s in grid:
         parts = [env.replace("/", "_").replace(":", "_"), *([f"{d}d"] if d is not None else []),
@@ -337,10 +415,11 @@ def compare(
                 *(arg for name, value in zip(swept, values) for arg in (f"--{name.replace('_', '-')}", value)), *extra]
         jobs_all.append(make_job(name, out / name, args, cost=(d or 1) * (1.5 if a in ("man", "branch") else 1)))
     unfinished = jobs_all if force else [job for job in jobs_all if not finished_run(job)]
-    check_replay_memory(unfinished, jobs if ray_address in (None, "local") else 1)  # a cluster's nodes: one run each at least
+    # a cluster's nodes: one run each at least
+    check_replay_memory(unfinished, jobs if ray_address in (None, "local") else 1)
     to_run = unfinished if force else [as_resumed(job) for job in unfinished]
     reused, resuming = len(jobs_all) - len(to_run), sum(job.args[0] == "--resume" for job in to_run)
-    console.print(f"[bold]man compare {env}[/]: {len(jobs_all)} runs in {out}"
+    console.print(f"[bold]man compare {env}[/]: {counted(len(jobs_all), 'run')} in {out}"
                   + (f" ({reused} finished before, reused)" if reused else "")
                   + (f" ({resuming} resumed from their checkpoints)" if resuming else "")
                   + (f", {min(jobs, len(to_run))} at a time" if to_run else ""))
@@ -363,12 +442,18 @@ def compare(
 
 @app.command("plot")
 def plot_runs(
-    run_dirs: list[Path] = typer.Argument(..., metavar="RUN_DIR...", show_default=False, help="Run folders, or folders of them (e.g. a 'man compare' --out)."),
-    out: Path = typer.Option(None, help="Folder for the figures and summary.csv (default: the runs' common folder)."),
+    run_dirs: list[Path] = typer.Argument(
+        ..., metavar="RUN_DIR...", show_default=False,
+        help="Run folders, or folders of them (e.g. a 'man compare' --out)."),
+    out: Path = typer.Option(
+        None,
+        help="Folder for the figures and summary.csv (default: the runs' common folder; of one run, RUN_DIR/plot)."),
 ):
     """Draw the figures and the summary table of 'man compare' from existing run folders."""
     runs = find_runs(run_dirs)
-    draw_comparison(runs, out or Path(os.path.commonpath([run.resolve() for run in runs])))
+    common = RunFolder(os.path.commonpath([run.resolve() for run in runs]))
+    # a run's own folder is not a comparison's: its figures go beside its files, where --force clears them
+    draw_comparison(runs, out or (common.plots if common.config.is_file() else common.path))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -385,7 +470,9 @@ def tabular_experiments() -> dict[str, Path]:
 
 @app.command()
 def tabular(
-    name: str = typer.Argument(None, metavar="NAME", show_default=False, help="The experiment; leave it out to list them."),
+    name: str = typer.Argument(
+        None, metavar="NAME", show_default=False,
+        help="The experiment; leave it out to list them."),
     out: Path = typer.Option(Path("runs/tabular"), help="Folder for NAME.png and NAME.csv."),
     seed: int = typer.Option(0, min=0, help="Seed."),
     quick: bool = typer.Option(False, "--quick", help="A small configuration, well under a minute."),
@@ -393,7 +480,8 @@ def tabular(
     """Run a tabular experiment of tabular/ (the same as python tabular/NAME.py)."""
     experiments = tabular_experiments()
     if name is None:
-        table = Table(title="Tabular experiments: man tabular NAME [--quick] [--out DIR] [--seed N]", title_justify="left")
+        table = Table(title="Tabular experiments: man tabular NAME [--quick] [--out DIR] [--seed N]",
+                      title_justify="left")
         table.add_column("NAME", style="bold")
         table.add_column("what it shows")
         for stem, path in experiments.items():

@@ -50,8 +50,8 @@ class MazeEnv(gym.Env):
 
     - Observation (``obs="paper"``): ``(position, target)``, each coordinate scaled from
       ``[0, size-1]`` to ``[-1, 1]``, float32, shape ``(2 dims,)``. The authors feed raw
-      integers; centred inputs learn far better (README, *Defaults that depart from the
-      paper*). ``obs="relative"`` appends ``(target - position) / (size - 1)``, shape
+      integers; centred inputs learn far better (docs/agents.md). ``obs="relative"`` appends
+      ``(target - position) / (size - 1)``, shape
       ``(3 dims,)``: a linear function of the paper's observation, so it adds no information,
       only an input in which "this axis is aligned" is one value (0) instead of a relation
       between two separately scaled inputs.
@@ -228,7 +228,7 @@ def stack_reward(before, after, columns):
     under = before[list(columns)]
     rest = under.max()  # the block rests on the highest column under it
     # L: it rests on a block, not on the floor
-    l = float(rest > SAME)
+    l = float(rest > SAME)  # noqa: E741 (the paper's name of the term)
     # O: 0.7 per column under it lower than the one it rests on
     o = 0.7 * float(np.sum(under < rest - SAME))
     return b - h - l - o
@@ -278,12 +278,9 @@ class StackEnv(gym.Env):
     - ``render()`` (``render_mode="rgb_array"``): a front view of the table from PyBullet's CPU
       renderer.
 
-    The simulation settings below were chosen by measurement. On 5,100 random drops they stay as
-    close to a finer simulation (1/480 s, 100 solver iterations) as PyBullet's default solver
-    residual and contact threshold do: 476 blocks fell off the table against 446 (406 with the
-    defaults), 896 toppled against 898 (942), and the mean final heights agree within 0.05
-    units; at 190 steps/s against 85 (160). Each env owns its physics client, and every episode
-    starts a new simulation.
+    The simulation settings below stay as close to a finer simulation as PyBullet's defaults do,
+    at a higher speed (docs/environments.md). Each env owns its physics client, and every
+    episode starts a new simulation.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4, "episode_metrics": ("height", "bumpiness", "fell")}

@@ -1166,30 +1166,24 @@ class Config:
     where noted.
 
     The docstring of a field is the help of its ``man train`` option (its first paragraph) and its
-    row in the README's table of options; its :func:`setting` gives the option's panel and bounds."""
+    row in the table of options of docs/agents.md; its :func:`setting` gives the option's panel and
+    bounds."""
 
     agent: str = setting("man")
     """The agent: ``man``; the flat baselines ``dqn`` and ``ddqn`` (Double DQN); or ``branch``,
     MAN without the enriched state (independent heads on a shared torso)."""
     target: str = setting("paper")
     """Reading of the MAN target: ``paper`` (Algorithm 1), ``code`` (the authors' code) or
-    ``chain`` (Definition 3) (README: 'The target')."""
+    ``chain`` (Definition 3) (docs/agents.md)."""
     steps: int = setting(30_000, RUN, at_least=1)
-    """Environment steps (the maze: 60,000; its sparse reward and any other env: 30,000).
-
-    Smaller than a paper run, so that a 6-D maze takes minutes."""
+    """Environment steps (the maze: 60,000; its sparse reward and any other env: 30,000)."""
     hidden: tuple[int, ...] = setting((128, 128), at_least=1)
-    """Hidden widths of each Q-network's head, comma-separated (Atari: 512, after the Nature CNN).
-
-    The paper's maze networks: 256-512-256 (``Config.paper()``)."""
+    """Hidden widths of each Q-network's head, comma-separated (Atari: 512, after the Nature CNN)."""
     shared_torso: bool = setting(False)
     """One torso for all sub-action heads: the Nature CNN on frames, the first hidden layer on
     flat observations (``branch`` always shares)."""
     lr: float = setting(1e-4, above=0)
-    """Adam learning rate.
-
-    The best of a sweep over 3e-5..3e-3 for all four agents on the 4-D maze (REPRODUCTION.md).
-    The authors' maze code: 1e-3 for MAN, 1e-5 for DQN."""
+    """Adam learning rate."""
     adam_eps: float = setting(1e-8, above=0)
     """Adam's ε (Atari: 1.5e-4)."""
     gamma: float = setting(0.99, at_least=0, at_most=1)
@@ -1205,9 +1199,7 @@ class Config:
     """Replay capacity."""
     learning_starts: int = setting(1_000, at_least=0)
     """The burn-in: steps of uniformly random (valid) actions before the first update; ε
-    decays from there.
-
-    The authors' code: a 10k random burn-in."""
+    decays from there."""
     train_every: int = setting(1, at_least=1)
     """Environment steps per gradient update."""
     eps_start: float = setting(1.0, at_least=0, at_most=1)
@@ -1220,9 +1212,7 @@ class Config:
     """ε-greedy per sub-action (``sub``, Algorithm 1) or per joint action (``joint``: the whole
     action random or the whole greedy chain, as DQN explores)."""
     loss: str = setting("huber")
-    """The TD loss: ``huber`` or ``mse`` (the paper's).
-
-    Huber learns the maze far better (README, *Defaults that depart from the paper*)."""
+    """The TD loss: ``huber`` or ``mse`` (the paper's)."""
     eval_every: int = setting(5_000, RUN, at_least=0)
     """An evaluation every that many steps (0: only at the end)."""
     eval_episodes: int = setting(100, RUN, at_least=1)
@@ -1238,47 +1228,39 @@ class Config:
     In Python, a :class:`Checkpoint` event every that many steps (0: never), whose receiver
     saves ``Trainer.state_dict()``."""
     eval_seed: int = setting(1_000_000, RUN, at_least=0)
-    """Evaluation episode i resets its env with seed EVAL_SEED + i.
-
-    Every evaluation, of every run and agent, sees the same episodes."""
+    """Evaluation episode i resets its env with seed EVAL_SEED + i: every evaluation, of every run
+    and agent, sees the same episodes."""
     seed: int = setting(0, RUN, at_least=0)
     """Seeds the weights, exploration, replay sampling and the training env."""
     compile: bool = setting(False, RUN)
     """Compile the update with ``torch.compile`` (a GPU: CUDA graphs): faster after seconds to
-    minutes of compiling; results equal to float rounding, not bit for bit (README: 'Speed')."""
+    minutes of compiling; results equal to float rounding, not bit for bit (docs/speed.md)."""
     device: str = setting("auto", RUN)
     """``auto`` (cuda when available), ``cpu`` or ``cuda``."""
 
     @classmethod
     def maze(cls, **overrides) -> "Config":
-        """The maze's defaults (``man train maze``), chosen by a sweep over γ and the maze's
-        observation on the 6-D maze (REPRODUCTION.md, *The maze defaults*): γ 0.5 and 60k
-        steps. The shaped reward makes the myopic policy optimal, and at γ 0.99 the value gaps
-        between moves drown in TD noise. The observation belongs to the env, not to a Config:
-        ``man train maze`` makes ``MazeEnv(obs="relative")``, whose default is ``"paper"``."""
+        """The maze's settings (``man train maze``), chosen by a sweep (REPRODUCTION.md, *The maze
+        defaults*). Its observation belongs to the env: ``man train maze`` makes
+        ``MazeEnv(obs="relative")``."""
         return cls(**{"gamma": 0.5, "steps": 60_000, **overrides})
 
     @classmethod
     def paper(cls, **overrides) -> "Config":
-        """The paper's maze setting (Section V-A and the authors' code): 256-512-256, MSE,
-        a 10k-step burn-in."""
+        """The paper's maze setting (Section V-A and the authors' code: ``--preset paper``)."""
         return cls(**{"hidden": (256, 512, 256), "loss": "mse", "learning_starts": 10_000,
                       **overrides})
 
     @classmethod
     def stack(cls, **overrides) -> "Config":
-        """Block stacking (Section V-B) as the authors train it: 20k steps, Adam 3e-4, soft
-        target τ 0.005, ε 1 → 0.1 over 10k steps; evaluations every 2k steps."""
+        """Block stacking (Section V-B) as the authors train it."""
         return cls(**{"steps": 20_000, "lr": 3e-4, "eval_every": 2_000, **overrides})
 
     @classmethod
     def atari(cls, **overrides) -> "Config":
-        """Atari (Section V-C) after van Hasselt et al. 2016 and the paper: Nature CNN with a
-        512-unit layer, Adam 6.25e-5 (ε 1.5e-4), 10M agent steps, replay 1M, learning from 50k,
-        one update every 4 agent steps, a hard target copy every 10k agent steps (2,500
-        updates), ε 1 → 0.1 over 1M agent steps; evaluation at ε = 0.05. Huber loss: the
-        DQN papers' error clipping. Checkpoints every 250k steps: each holds the replay memory,
-        about 7 KB per transition."""
+        """Atari (Section V-C) after van Hasselt et al. 2016 and the paper: a hard target copy every
+        10k agent steps, here 2,500 updates of one every 4 steps; Huber loss, the DQN papers'
+        error clipping. A checkpoint holds the replay memory, so they are few."""
         return cls(**{"steps": 10_000_000, "hidden": (512,), "lr": 6.25e-5, "adam_eps": 1.5e-4,
                       "buffer_size": 1_000_000, "learning_starts": 50_000, "train_every": 4,
                       "target_update_every": 2_500, "eps_decay_steps": 1_000_000, "eval_every": 250_000,
@@ -1286,14 +1268,12 @@ class Config:
 
     @classmethod
     def locomotion(cls, **overrides) -> "Config":
-        """Continuous control with each action dimension discretised (``man train ENV --bins K``,
-        the PyBullet locomotion benchmark): the published BDQN settings (Tavakoli et al.
-        2018) and protocol, with Adam 3e-4 and the MSE loss chosen by a sweep (REPRODUCTION.md,
-        *Beyond the paper: continuous control*): 300k steps; batch 64, replay 100k, learning
-        from 10k, ε 1 → 0.05 over 50k steps, a hard target copy every 2,000 updates; after
-        every 10k steps an evaluation of at least 5,000 steps at ε 0.001."""
+        """Continuous control with each action dimension discretised (``man train ENV --bins K``):
+        the published BDQN settings and protocol (Tavakoli et al. 2018), with the learning rate
+        and loss that a sweep chose (REPRODUCTION.md, *Beyond the paper: continuous control*)."""
         return cls(**{"steps": 300_000, "lr": 3e-4, "loss": "mse", "batch_size": 64, "buffer_size": 100_000,
-                      "learning_starts": 10_000, "eps_end": 0.05, "eps_decay_steps": 50_000, "target_update_every": 2_000,
+                      "learning_starts": 10_000, "eps_end": 0.05, "eps_decay_steps": 50_000,
+                      "target_update_every": 2_000,
                       "eval_every": 10_000, "eval_episodes": 1, "eval_steps": 5_000, "eval_epsilon": 0.001,
                       **overrides})
 
@@ -1309,7 +1289,8 @@ class Config:
             for x in value if isinstance(value, tuple) else (value,):
                 if isinstance(x, float) and not math.isfinite(x):
                     raise ValueError(f"{f.name} must be a finite number, not {x}")
-                if (low is not None and x < low) or (high is not None and x > high) or (above is not None and x <= above):
+                within = (low is None or x >= low) and (high is None or x <= high) and (above is None or x > above)
+                if not within:
                     raise ValueError(f"{f.name} must be {bounds(f.metadata)}, not {value}")
         check_device(self.device)
 
@@ -1349,7 +1330,8 @@ def env_spaces(env) -> tuple[tuple[int, ...], tuple[int, ...]]:
         raise ValueError(f"the observation space must be a flat Box or (C, H, W) uint8 frames, not {obs}")
     if frames and min(obs.shape[1:]) < MIN_FRAME:
         raise ValueError(f"frames of shape {obs.shape} are too small for the Nature CNN, which needs (C, H, W) with H "
-                         f"and W at least {MIN_FRAME} (channels-last (H, W, C) frames? man train atari preprocesses them)")
+                         f"and W at least {MIN_FRAME} (channels-last (H, W, C) frames? man train atari preprocesses "
+                         "them)")
     return tuple(int(d) for d in obs.shape), nvec
 
 

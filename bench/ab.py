@@ -62,7 +62,8 @@ def main(argv=None) -> int:
         figures = {checkout: run(checkout, command, args.figure) for checkout in order}
         ratios.append(figures[b] / figures[a])
         print(f"round {round_ + 1}: A {figures[a]:.2f}, B {figures[b]:.2f}, B/A {ratios[-1]:.3f}", flush=True)
-    print(f"B/A: median {statistics.median(ratios):.3f}, {min(ratios):.3f} to {max(ratios):.3f} over {len(ratios)} rounds "
+    print(f"B/A: median {statistics.median(ratios):.3f}, {min(ratios):.3f} to {max(ratios):.3f} over {len(ratios)} "
+          "rounds "
           f"({'wall seconds' if args.figure is None else 'the figure ' + repr(args.figure)})")
     return 0
 

@@ -89,7 +89,8 @@ def main():
     from rich.table import Table
 
     device = man.resolve_device(args.device)
-    table = Table(title=f"Atari {args.game} on {device}, {args.threads} CPU thread(s), {args.steps} agent steps per row",
+    title = f"Atari {args.game} on {device}, {args.threads} CPU thread(s), {args.steps} agent steps per row"
+    table = Table(title=title,
                   title_justify="left")
     for column in ("agent", "acting steps/s", "training steps/s", "ms per update"):
         table.add_column(column, justify="right")

@@ -109,7 +109,8 @@ def make_envs(name: str, game: str):
         raise ValueError(f"no env {name!r} in the check: maze, stack or atari")
     small = dict(buffer_size=2_000, target_update_every=50)  # the memory of a few hundred frames
     return (gym.make(envs.ENVS["atari"], game=game),
-            gym.make(envs.ENVS["atari"], game=game, training=False, max_episode_frames=2_000), man.Config.atari(**small))
+            gym.make(envs.ENVS["atari"], game=game, training=False, max_episode_frames=2_000),
+            man.Config.atari(**small))
 
 
 def minibatches(env, config: man.Config, count: int, held: int):
@@ -195,9 +196,11 @@ def check_row(name: str, agent: str, game: str, device: str, steps: int) -> tupl
     rate, loss = training(env, eval_env, config, device, steps)
     failures = []
     if not (found["loss_diff"] <= TOLERANCE and found["q_diff"] <= TOLERANCE):
-        failures.append(f"results differ from the CPU's by {max(found['loss_diff'], found['q_diff']):.1e} > {TOLERANCE:.0e}")
+        failures.append(f"results differ from the CPU's by {max(found['loss_diff'], found['q_diff']):.1e} > "
+                        f"{TOLERANCE:.0e}")
     if found["same_greedy"] < 1.0:
-        failures.append(f"greedy actions differ from the CPU's on {1 - found['same_greedy']:.0%} of the held observations")
+        failures.append(f"greedy actions differ from the CPU's on {1 - found['same_greedy']:.0%} of the held "
+                        "observations")
     if found["off_device"]:
         failures.append(f"not on {device}: {', '.join(found['off_device'][:4])}")
     if found["host_ops"] and device != "cpu":
@@ -226,7 +229,8 @@ def command_line(device: str) -> list[str]:
         for command, what in steps:
             done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300)
             if done.returncode != 0:
-                return failures + [f"man {what} exited {done.returncode}: {(done.stderr or done.stdout).strip()[-300:]}"]
+                said = (done.stderr or done.stdout).strip()[-300:]
+                return failures + [f"man {what} exited {done.returncode}: {said}"]
             if what == "train":
                 summary = json.loads((run / "summary.json").read_text())
                 if summary.get("device") != str(torch.device(device)):
@@ -234,7 +238,8 @@ def command_line(device: str) -> list[str]:
             if what == "eval":
                 shown = f"{summary['mean_return']:.2f}"
                 if shown not in done.stdout:
-                    failures.append(f"man eval on the CPU did not repeat the run's mean return {shown}: {done.stdout.strip()[-200:]}")
+                    failures.append(f"man eval on the CPU did not repeat the run's mean return {shown}: "
+                                    f"{done.stdout.strip()[-200:]}")
         resumed = json.loads((run / "summary.json").read_text())
         if resumed.get("steps") != 1200:
             failures.append(f"the resumed run ended at {resumed.get('steps')} steps, not 1200")

@@ -5,7 +5,7 @@
 
 torch picks its vector kernels by what the CPU has (``ATEN_CPU_CAPABILITY``: AVX-512, AVX2 or
 none) and MKL its code path for matrix products (``MKL_CBWR``), so the same seed takes another
-path through training on another CPU (README, *Reproducibility*). ``--portable-kernels`` (in
+path through training on another CPU (docs/reproducibility.md). ``--portable-kernels`` (in
 ``man train``) runs on the paths that every x86-64 CPU has: torch without vector kernels and
 MKL's conditional-numerical-reproducibility mode ``COMPATIBLE``.
 

@@ -92,34 +92,53 @@ def figures() -> dict:
         return lambda seed: t.learn_sparse_maze_from_random_transitions(t.SPARSE_TABULAR[kind](gamma), seed)
 
     return {
-        "tabular-maq-paper": (lambda seed: t.tabular_2d(t.tabular_maq("paper"), seed), "test_tabular_maq_solves_a_2d_maze", "== 1"),
-        "tabular-maq-chain": (lambda seed: t.tabular_2d(t.tabular_maq("chain"), seed), "test_tabular_maq_solves_a_2d_maze", "== 1"),
+        "tabular-maq-paper": (lambda seed: t.tabular_2d(t.tabular_maq("paper"), seed),
+                              "test_tabular_maq_solves_a_2d_maze", "== 1"),
+        "tabular-maq-chain": (lambda seed: t.tabular_2d(t.tabular_maq("chain"), seed),
+                              "test_tabular_maq_solves_a_2d_maze", "== 1"),
         "tabular-q": (lambda seed: t.tabular_2d(t.tabular_q, seed), "test_flat_tabular_q_solves_a_2d_maze", "== 1"),
-        "sparse-tabular-chain": (sparse_tabular("chain", 0.99), "test_tabular_learning_on_a_sparse_maze_needs_the_bootstrap", "== 1"),
+        "sparse-tabular-chain": (sparse_tabular("chain", 0.99),
+                                 "test_tabular_learning_on_a_sparse_maze_needs_the_bootstrap", "== 1"),
         "sparse-tabular-chain-gamma0": (sparse_tabular("chain", 0.0), "(its control)", "<= 0.3"),
-        "sparse-tabular-q": (sparse_tabular("q", 0.99), "test_tabular_learning_on_a_sparse_maze_needs_the_bootstrap", "== 1"),
+        "sparse-tabular-q": (sparse_tabular("q", 0.99), "test_tabular_learning_on_a_sparse_maze_needs_the_bootstrap",
+                             "== 1"),
         "sparse-tabular-q-gamma0": (sparse_tabular("q", 0.0), "(its control)", "<= 0.3"),
-        "chain-convergence-error": (chain_convergence, "test_the_chain_reading_converges_to_v_star_on_a_2d_maze", "< 1e-3"),
-        "paper-bias-to-fixed-point": (lambda seed: paper_bias(seed, "fixed"), "test_the_paper_reading_under_uniform_behaviour_is_biased", "< 0.35"),
-        "paper-bias-to-v-star": (lambda seed: paper_bias(seed, "v_star"), "test_the_paper_reading_under_uniform_behaviour_is_biased", "> 0.7"),
-        "sparse-deep-paper": (lambda seed: sparse(seed, "paper")[0], "test_deep_man_needs_its_bootstrap_on_a_sparse_maze", ">= 0.8"),
+        "chain-convergence-error": (chain_convergence, "test_the_chain_reading_converges_to_v_star_on_a_2d_maze",
+                                    "< 1e-3"),
+        "paper-bias-to-fixed-point": (lambda seed: paper_bias(seed, "fixed"),
+                                      "test_the_paper_reading_under_uniform_behaviour_is_biased", "< 0.35"),
+        "paper-bias-to-v-star": (lambda seed: paper_bias(seed, "v_star"),
+                                 "test_the_paper_reading_under_uniform_behaviour_is_biased", "> 0.7"),
+        "sparse-deep-paper": (lambda seed: sparse(seed, "paper")[0],
+                              "test_deep_man_needs_its_bootstrap_on_a_sparse_maze", ">= 0.8"),
         "sparse-deep-paper-value": (lambda seed: sparse(seed, "paper")[1], "(the same test)", ">= 1"),
-        "sparse-deep-chain": (lambda seed: sparse(seed, "chain")[0], "test_deep_man_needs_its_bootstrap_on_a_sparse_maze", ">= 0.8"),
+        "sparse-deep-chain": (lambda seed: sparse(seed, "chain")[0],
+                              "test_deep_man_needs_its_bootstrap_on_a_sparse_maze", ">= 0.8"),
         "sparse-deep-chain-value": (lambda seed: sparse(seed, "chain")[1], "(the same test)", ">= 1"),
         "sparse-deep-gamma0": (lambda seed: sparse(seed, "paper", 0.0)[0], "(success at γ 0: not asserted)", "-"),
-        "sparse-deep-gamma0-value": (lambda seed: sparse(seed, "paper", 0.0)[1], "test_deep_man_without_bootstrapping_fails_the_sparse_maze", "<= 0.5"),
-        "small-2d-man": (lambda seed: t.small_2d_maze("man", seed).success_rate, "test_deep_man_solves_a_small_2d_maze", ">= 0.85"),
-        "maze-3d-defaults": (lambda seed: t.maze_3d(man.Config.maze(), "relative", seed).success_rate, "test_the_maze_defaults_solve_a_3d_maze", ">= 0.85"),
-        "maze-3d-paper": (lambda seed: t.maze_3d(man.Config(), "paper", seed).success_rate, "test_the_papers_gamma_and_observation_do_not_solve_it_in_that_budget", "<= 0.75"),
-        "coupled-man": (lambda seed: t.coupled("man", 1, seed), "test_man_coordinates_coupled_sub_actions_that_independent_heads_cannot", ">= 0.9"),
+        "sparse-deep-gamma0-value": (lambda seed: sparse(seed, "paper", 0.0)[1],
+                                     "test_deep_man_without_bootstrapping_fails_the_sparse_maze", "<= 0.5"),
+        "small-2d-man": (lambda seed: t.small_2d_maze("man", seed).success_rate, "test_deep_man_solves_a_small_2d_maze",
+                         ">= 0.85"),
+        "maze-3d-defaults": (lambda seed: t.maze_3d(man.Config.maze(), "relative", seed).success_rate,
+                             "test_the_maze_defaults_solve_a_3d_maze", ">= 0.85"),
+        "maze-3d-paper": (lambda seed: t.maze_3d(man.Config(), "paper", seed).success_rate,
+                          "test_the_papers_gamma_and_observation_do_not_solve_it_in_that_budget", "<= 0.75"),
+        "coupled-man": (lambda seed: t.coupled("man", 1, seed),
+                        "test_man_coordinates_coupled_sub_actions_that_independent_heads_cannot", ">= 0.9"),
         "coupled-branch": (lambda seed: t.coupled("branch", 1, seed), "(its control)", "<= 0.4"),
-        "uncoupled-man": (lambda seed: t.coupled("man", None, seed), "test_on_the_uncoupled_maze_independent_heads_do_as_well", ">= 0.7"),
-        "uncoupled-branch": (lambda seed: t.coupled("branch", None, seed), "test_on_the_uncoupled_maze_independent_heads_do_as_well", ">= 0.85"),
-        "paste-learned": (lambda seed: pasted(seed)["learned"], "test_the_pasted_block_runs_alone_and_its_loop_learns_a_maze", ">= 0.75"),
+        "uncoupled-man": (lambda seed: t.coupled("man", None, seed),
+                          "test_on_the_uncoupled_maze_independent_heads_do_as_well", ">= 0.7"),
+        "uncoupled-branch": (lambda seed: t.coupled("branch", None, seed),
+                             "test_on_the_uncoupled_maze_independent_heads_do_as_well", ">= 0.85"),
+        "paste-learned": (lambda seed: pasted(seed)["learned"],
+                          "test_the_pasted_block_runs_alone_and_its_loop_learns_a_maze", ">= 0.75"),
         "paste-untrained": (lambda seed: pasted(seed)["untrained"], "(its control)", "<= 0.3"),
-        "lesson-first": (lambda seed: lesson(seed)[0], "test_the_pasted_block_alone_runs_its_lesson_and_prints_a_rising_curve", "<= -15"),
+        "lesson-first": (lambda seed: lesson(seed)[0],
+                         "test_the_pasted_block_alone_runs_its_lesson_and_prints_a_rising_curve", "<= -15"),
         "lesson-last": (lambda seed: lesson(seed)[-1], "(the same test)", ">= -6.5"),
-        "reach-man": (lambda seed: loco.reach("man", seed=seed), "test_man_learns_a_small_discretised_box_task", ">= -9"),
+        "reach-man": (lambda seed: loco.reach("man", seed=seed), "test_man_learns_a_small_discretised_box_task",
+                      ">= -9"),
         "reach-untrained": (lambda seed: loco.reach("man", steps=0, seed=seed), "(its control)", "<= -20"),
     }
 
@@ -151,7 +170,8 @@ def child(names: list[str], seed: int):
     for name in names:
         start = time.perf_counter()
         value = float(table[name][0](seed))
-        print(json.dumps({"name": name, "seed": seed, "value": value, "s": round(time.perf_counter() - start, 1)}), flush=True)
+        print(json.dumps({"name": name, "seed": seed, "value": value, "s": round(time.perf_counter() - start, 1)}),
+              flush=True)
 
 
 def run_child(path: str, args: list[str]) -> str:
@@ -202,7 +222,8 @@ def main(argv=None) -> int:
     print(f"\n{'figure':30} {'bound':>8} {'worst..best over every seed and path':>38}   per path: mean (min..max)")
     for name in names:
         every = [v for path in paths for v in values.get((name, path), [])]
-        per_path = "  ".join(f"{path} {statistics.mean(values[name, path]):.3f} ({min(values[name, path]):.2f}..{max(values[name, path]):.2f})"
+        per_path = "  ".join(f"{path} {statistics.mean(values[name, path]):.3f} "
+                             f"({min(values[name, path]):.2f}..{max(values[name, path]):.2f})"
                              for path in paths if (name, path) in values)
         print(f"{name:30} {table[name][2]:>8} {min(every):>18.3f} .. {max(every):<18.3f}  {per_path}")
     if args.csv:

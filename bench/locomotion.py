@@ -114,8 +114,10 @@ def main(argv=None) -> int:
     for env_id in args.envs.split(","):
         for agent in args.agents.split(","):
             r = rates(env_id, agent, args.steps)
-            print(f"{env_id:26} {agent:7} {r['burn_in']:7.0f}/s {r['training_early']:11.0f}/s {r['training_late']:7.0f}/s "
-                  f"{r['evaluation']:9.0f}/s  {r['run_s'] / 60:5.1f} min ({300_000 / r['run_s']:.0f} steps/s)", flush=True)
+            print(f"{env_id:26} {agent:7} {r['burn_in']:7.0f}/s {r['training_early']:11.0f}/s "
+                  f"{r['training_late']:7.0f}/s "
+                  f"{r['evaluation']:9.0f}/s  {r['run_s'] / 60:5.1f} min ({300_000 / r['run_s']:.0f} steps/s)",
+                  flush=True)
     return 0
 
 

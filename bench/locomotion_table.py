@@ -110,10 +110,12 @@ def main(argv=None) -> int:
     rows = []
     order = list(OURS)
     for env in sorted({env for env, _ in ours}):
-        for agent in sorted((a for e, a in ours if e == env), key=lambda a: order.index(a) if a in order else len(order)):
+        for agent in sorted((a for e, a in ours if e == env),
+                            key=lambda a: order.index(a) if a in order else len(order)):
             points, runs = ours[env, agent]["curve"], ours[env, agent]["runs"]
             rows.append({"env": env, "source": "ours", "agent": OURS.get(agent, agent), "seeds": len(runs),
-                         **{f"{n // 1000}k": f"{points[n][0]:.0f} ± {points[n][1]:.0f}" if n in points else "" for n in AT},
+                         **{f"{n // 1000}k": f"{points[n][0]:.0f} ± {points[n][1]:.0f}" if n in points else ""
+                            for n in AT},
                          "wall_s": " / ".join(f"{run['wall_s']:.0f}" for run in runs),
                          "steps_per_s": " / ".join(f"{run['steps_per_s']:.0f}" for run in runs)})
         for key, label in THEIRS.items():
@@ -137,12 +139,14 @@ def main(argv=None) -> int:
         writer = csv.writer(f)
         writer.writerow(["env", "agent", "step", "mean", "std"])
         for (env, agent), group in sorted(ours.items()):
-            writer.writerows([env, agent, step, round(m, 4), round(sd, 4)] for step, (m, sd) in sorted(group["curve"].items()))
+            writer.writerows([env, agent, step, round(m, 4), round(sd, 4)] for step,
+                             (m, sd) in sorted(group["curve"].items()))
     with open(args.out / "runs.csv", "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(["env", "agent", "run", "steps", "wall_s", "steps_per_s"])
         for (env, agent), group in sorted(ours.items()):
-            writer.writerows([env, agent, run["name"], run["steps"], round(run["wall_s"], 1), round(run["steps_per_s"], 1)]
+            writer.writerows([env, agent, run["name"], run["steps"], round(run["wall_s"], 1),
+                              round(run["steps_per_s"], 1)]
                              for run in group["runs"])
     import matplotlib
 
@@ -157,7 +161,8 @@ def main(argv=None) -> int:
         for (e, agent), group in sorted(ours.items()):
             if e == env:
                 seeds = len(group["runs"])
-                band(ax, group["curve"], f"ours {OURS.get(agent, agent)} ({seeds} seed{'s' if seeds > 1 else ''})", linewidth=2,
+                band(ax, group["curve"], f"ours {OURS.get(agent, agent)} ({seeds} seed{'s' if seeds > 1 else ''})",
+                     linewidth=2,
                      alpha=0.2, color=COLOURS.get(agent))
         reached = max(max(group["curve"], default=0) for (e, _), group in ours.items() if e == env)
         ax.set_xlim(0, max(reached, 100_000) * 1.05)

@@ -142,7 +142,8 @@ def main():
     torch.set_num_threads(1)
     steps = 300 if args.quick else 2_000
     grid = {("man", False): (2, 6) if args.quick else (2, 4, 6, 8, 10),
-            ("dqn", False): (2, 6) if args.quick else (2, 4, 6, 8), ("ddqn", False): (2, 6) if args.quick else (2, 4, 6, 8),
+            ("dqn", False): (2, 6) if args.quick else (2, 4, 6, 8),
+            ("ddqn", False): (2, 6) if args.quick else (2, 4, 6, 8),
             ("man", True): (6,) if args.quick else (6, 2, 10), ("dqn", True): (6,)}  # True: --compile
     # 6-D compiles first: a later size reuses part of the compiling, so its first update is shorter
     gflops = matmul_gflops()
@@ -155,7 +156,8 @@ def main():
                          "first_update_s": round(first_update, 2), "env_steps_per_s": round(env_rate, 1),
                          "steps_per_s_60k": round(RUN / (RUN / env_rate + first_update), 1),
                          "updates_per_s": round(update_rate, 1), "ms_per_step": round(1e3 / env_rate, 3),
-                         "roofline_ms_per_update": round(roof * 1e3, 4), "update_over_roofline": round(per_update / roof, 1)})
+                         "roofline_ms_per_update": round(roof * 1e3, 4),
+                         "update_over_roofline": round(per_update / roof, 1)})
     for dims in (6,) if args.quick else (2, 6):
         rate = sb3(dims, steps)
         if rate is not None:
@@ -169,7 +171,8 @@ def main():
     for dims in (6,) if args.quick else (2, 6, 10):
         stacked, reference = network_ms(dims)
         print(f"{dims}-D, MAN's {dims} networks, forward and backward on a batch of {BATCH}: stacked (man.QNetworks) "
-              f"{stacked:.2f} ms, the plain reference (man.ReferenceQNetworks) {reference:.2f} ms, {reference / stacked:.1f}x")
+              f"{stacked:.2f} ms, the plain reference (man.ReferenceQNetworks) {reference:.2f} ms, "
+              f"{reference / stacked:.1f}x")
 
 
 def against_sb3(rows):
@@ -179,20 +182,22 @@ def against_sb3(rows):
         return
     sb3_rate = rate["sb3-dqn", 6]["env_steps_per_s"]
     for agent, column, what in (("man", "env_steps_per_s", "eager"), ("man --compile", "env_steps_per_s", "compiled"),
-                                ("man --compile", "steps_per_s_60k", f"compiled, over a {RUN:,}-step run with its compiling")):
+                                ("man --compile", "steps_per_s_60k", f"compiled, over a {RUN:,}-step run with its "
+                                                                     "compiling")):
         print(f"6-D: MAN {what} {rate[agent, 6][column]:.0f} env steps/s, "
               f"{rate[agent, 6][column] / sb3_rate:.2f}x Stable-Baselines3 DQN's {sb3_rate:.0f}")
 
 
 def report(rows, gflops, out: Path):
+    import matplotlib
     from rich.console import Console
     from rich.table import Table
-    import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    table = Table(title=f"Speed, 1 thread, hidden {HIDDEN}, batch {BATCH}; matmul {gflops:.1f} GFLOP/s", title_justify="left")
+    table = Table(title=f"Speed, 1 thread, hidden {HIDDEN}, batch {BATCH}; matmul {gflops:.1f} GFLOP/s",
+                  title_justify="left")
     for column in rows[0]:
         table.add_column(column, justify="right")
     for row in rows:
@@ -207,7 +212,8 @@ def report(rows, gflops, out: Path):
     for kind in dict.fromkeys(r["agent"] for r in rows):
         mine = [r for r in rows if r["agent"] == kind]
         ax.plot([r["dims"] for r in mine], [r["ms_per_step"] for r in mine], "o-", label=kind)
-    ax.set(xlabel="maze dimensions N (DQN: 3^N outputs; MAN: N networks of 3)", ylabel="ms per env step (with one update)",
+    ax.set(xlabel="maze dimensions N (DQN: 3^N outputs; MAN: N networks of 3)", ylabel="ms per env step (with one "
+                                                                                       "update)",
            yscale="log", title="Time per training step against N")
     ax.legend()
     fig.tight_layout()

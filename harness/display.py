@@ -79,9 +79,11 @@ class Monitor:
         self.means = tuple(f"mean_{name}" for name in names)
         self.metric_rows, self.eval_rows = [list(r) for r in rows[0]], [list(r) for r in rows[1]]
         # a blank success: the env does not say (man.success)
-        self.episodes = [man.Episode(*r[:4], None if r[4] == "" else bool(r[4]), {n: v for n, v in zip(names, r[5:]) if v != ""})
+        self.episodes = [man.Episode(*r[:4], None if r[4] == "" else bool(r[4]),
+                                     {n: v for n, v in zip(names, r[5:]) if v != ""})
                          for r in self.metric_rows]
-        self.evaluations = [man.Evaluation(r[0], r[1], math.nan if r[2] == "" else r[2], r[3], dict(zip(self.means, r[4:])))
+        self.evaluations = [man.Evaluation(r[0], r[1], math.nan if r[2] == "" else r[2], r[3],
+                                           dict(zip(self.means, r[4:])))
                             for r in self.eval_rows]
         self.folder = RunFolder(run_dir)
         self.metrics_file = open(self.folder.metrics, "w", newline="")
@@ -95,7 +97,8 @@ class Monitor:
         self.best = max(self.evaluations, key=lambda e: e.mean_return, default=None)
         self.best_weights = best_weights
         self.wall_before, self.started = wall_before, time.perf_counter()  # the run's wall time before this part
-        self.last_line = self.last_speed = (self.started, trainer.step)  # (time, step) of the last line, of the last speed
+        # (time, step) of the last line, of the last speed
+        self.last_line = self.last_speed = (self.started, trainer.step)
         if best_weights is not None:
             save_torch(best_weights, self.folder.best)
 
@@ -107,7 +110,8 @@ class Monitor:
                 self.tensorboard.flush()
             return
         if isinstance(event, man.Episode):
-            row = [event.step, event.episode, event.return_, event.length, "" if event.success is None else int(event.success),
+            row = [event.step, event.episode, event.return_, event.length,
+                   "" if event.success is None else int(event.success),
                    *(event.metrics.get(name, "") for name in self.names)]
             self.metrics.writerow(row)
             self.metrics_file.flush()  # readable as it grows (man compare's bars, tail -f)
@@ -126,7 +130,9 @@ class Monitor:
             self.eval_rows.append(row)
             self.evaluations.append(event)
             if self.tensorboard is not None:
-                self.log_scalars("eval", {"mean_return": event.mean_return, "success_rate": event.success_rate, **event.metrics})
+                self.log_scalars("eval",
+                                 {"mean_return": event.mean_return, "success_rate": event.success_rate,
+                                  **event.metrics})
             if self.best is None or event.mean_return > self.best.mean_return:
                 self.best, self.best_weights = event, cpu_copy(self.trainer.agent.state_dict())
                 save_torch(self.best_weights, self.folder.best)
@@ -177,10 +183,12 @@ class Monitor:
         if self.evaluations:
             last = self.evaluations[-1]
             if self.names:
-                shown = [(name, last.metrics[mean]) for name, mean in zip(self.names, self.means) if mean in last.metrics]
+                shown = [(name, last.metrics[mean]) for name,
+                         mean in zip(self.names, self.means) if mean in last.metrics]
                 if not self.clipped:  # the evaluation's return is its score where training clips
                     shown.insert(0, ("return", last.mean_return))
-                line += " · eval " + ", ".join(f"{name.replace('_', ' ')} {metric_text(name, value)}" for name, value in shown)
+                line += " · eval " + ", ".join(f"{name.replace('_', ' ')} {metric_text(name, value)}" for name,
+                                               value in shown)
             elif math.isnan(last.success_rate):  # the env has no notion of success
                 line += f" · eval return {last.mean_return:.1f}"
             else:
@@ -198,6 +206,11 @@ class Monitor:
             self.tensorboard.close()
 
 
+def counted(n: int, noun: str) -> str:
+    """``1 run``, ``3 runs``, ``1,000 runs``."""
+    return f"{n:,} {noun}" if n == 1 else f"{n:,} {noun}s"
+
+
 def metric_text(name: str, value: float) -> str:
     """An episode metric as printed: a human-normalised score (a fraction) as a percentage."""
     return f"{value:.1%}" if name.endswith("normalized_score") else f"{value:.2f}"
@@ -206,7 +219,8 @@ def metric_text(name: str, value: float) -> str:
 def evaluation_rows(evaluation: man.Evaluation, epsilon: float) -> dict:
     """The summary table's lines of an evaluation: success or the env's metrics, and the return."""
     says_success = not evaluation.metrics and not math.isnan(evaluation.success_rate)
-    rows = {"greedy success": f"{evaluation.success_rate:.0%} of {evaluation.episodes} episodes"} if says_success else {}
+    success = f"{evaluation.success_rate:.0%} of {evaluation.episodes} episodes"
+    rows = {"greedy success": success} if says_success else {}
     rows["greedy mean return" if epsilon == 0 else f"mean return (ε = {epsilon:g})"] = f"{evaluation.mean_return:.2f}"
     for key, value in evaluation.metrics.items():
         rows[key.replace("_", " ")] = metric_text(key, value)
@@ -228,11 +242,47 @@ def say_other_machine(run_dir: Path, record: dict, device: str):
     """A line where the run was trained on another machine than this one (:func:`other_machine`)."""
     note = other_machine(record, device)
     if note is not None:
-        console.print(f"[yellow]{run_dir} was trained on another machine ({note}): the same weights can give other results here "
-                      "in the last digits (README: 'Reproducibility')[/]", soft_wrap=True)
+        console.print(f"[yellow]{run_dir} was trained on another machine ({note}): the same weights can give other "
+                      "results here "
+                      "in the last digits (docs/reproducibility.md)[/]", soft_wrap=True)
 
 
 def runs_progress(quiet: bool) -> Progress:
     """The display of 'man compare': a bar per run under way and one for all."""
     return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                     TimeRemainingColumn(), console=console, disable=quiet)
+
+
+NARROW_HELP = 100  # columns under which --help gives each option's help a row of its own
+
+
+def install_narrow_help():
+    """At fewer than NARROW_HELP columns (80 wherever --help is piped), Typer's three columns of
+    names, types and help leave the help a few characters and cut words; there each option's help
+    goes under its names instead, at the panel's full width. Wider, Typer's own layout. Typer is
+    held below 0.26 (pyproject.toml), whose private panel function this replaces."""
+    import click
+    import typer.rich_utils as typer_rich
+    from rich.padding import Padding
+    from rich.panel import Panel
+
+    wide = typer_rich._print_options_panel
+
+    def options_panel(*, name, params, ctx, markup_mode, console):
+        if console.width >= NARROW_HELP:
+            return wide(name=name, params=params, ctx=ctx, markup_mode=markup_mode, console=console)
+        rows = Table.grid(expand=True)
+        for param in params:
+            line = Text(" / ".join([*param.opts, *param.secondary_opts]), style=typer_rich.STYLE_OPTION)
+            metavar = param.make_metavar(ctx=ctx)
+            if isinstance(param.type, click.types._NumberRangeBase) and param.type._describe_range():
+                metavar += f" [{param.type._describe_range()}]"  # as Typer shows a range
+            if metavar != "BOOLEAN" and not getattr(param, "is_flag", False):
+                line.append(" " + metavar, style=typer_rich.STYLE_METAVAR)
+            help_text = typer_rich._get_parameter_help(param=param, ctx=ctx, markup_mode=markup_mode)
+            rows.add_row(line)
+            rows.add_row(Padding(help_text, (0, 0, 0, 4)))
+        console.print(Panel(rows, border_style=typer_rich.STYLE_OPTIONS_PANEL_BORDER, title=name,
+                            title_align=typer_rich.ALIGN_OPTIONS_PANEL))
+
+    typer_rich._print_options_panel = options_panel

@@ -16,7 +16,6 @@ import envs
 import man
 from harness.errors import fail
 
-
 # The env options of each short name, and the settings it trains with by default, given its
 # env options (options given on the command line win). The maze's tuned defaults are for its
 # shaped reward; the sparse maze, where only bootstrapping carries the reward back, keeps the
@@ -24,8 +23,10 @@ from harness.errors import fail
 ENV_OPTIONS = {"maze": ("dims", "size", "max_steps", "obs", "reward", "max_moving"), "stack": (), "atari": ("game",)}
 ID_OPTIONS = ("bins",)  # the env options of any other gymnasium id
 DISCRETIZED = "man/Discretized-v0"  # a gymnasium id with a Box action, given --bins
-ENV_DEFAULTS = {envs.ENVS["maze"]: lambda kwargs: man.Config.maze() if kwargs.get("reward", "distance") == "distance" else man.Config(),
-                envs.ENVS["stack"]: lambda kwargs: man.Config.stack(), envs.ENVS["atari"]: lambda kwargs: man.Config.atari(),
+ENV_DEFAULTS = {envs.ENVS["maze"]: lambda kwargs: (man.Config.maze() if kwargs.get("reward", "distance") == "distance"
+                                                  else man.Config()),
+                envs.ENVS["stack"]: lambda kwargs: man.Config.stack(),
+                envs.ENVS["atari"]: lambda kwargs: man.Config.atari(),
                 DISCRETIZED: lambda kwargs: man.Config.locomotion()}
 
 # the env options that a preset sets unless they are typed: the paper's observation goes with
@@ -103,7 +104,8 @@ def env_spec(name: str, options: dict, given: set[str]) -> tuple[str, dict]:
 
 def env_title(env: str, kwargs: dict) -> str:
     """The env as titles name it: ``maze 6-D``, ``atari Boxing``, ``HopperBulletEnv-v0, 5 bins``."""
-    return (env + (f" {kwargs['dims']}-D" if "dims" in kwargs else "") + (f" {kwargs['game']}" if "game" in kwargs else "")
+    return (env + (f" {kwargs['dims']}-D" if "dims" in kwargs else "")
+            + (f" {kwargs['game']}" if "game" in kwargs else "")
             + (f", {kwargs['bins']} bins" if "bins" in kwargs else ""))
 
 

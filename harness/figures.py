@@ -17,7 +17,7 @@ from typing import Callable, NamedTuple
 from rich.table import Table
 
 import man
-from harness.display import console, metric_text
+from harness.display import console, counted, metric_text
 from harness.environments import env_title
 from harness.errors import fail
 from harness.runfolder import RunFolder
@@ -42,7 +42,8 @@ def draw_curve(run_dir: Path, episodes: list[man.Episode], evaluations: list[man
     left = axes[0]
     if episodes:
         returns = [e.return_ for e in episodes]
-        window = [sum(returns[max(0, i - 99): i + 1]) / len(returns[max(0, i - 99): i + 1]) for i in range(len(returns))]
+        last_100 = [returns[max(0, i - 99): i + 1] for i in range(len(returns))]
+        window = [sum(last) / len(last) for last in last_100]
         left.plot([e.step for e in episodes], window, label="training (ε-greedy), mean of 100 episodes")
     if not clipped:
         left.plot([e.step for e in evaluations], [e.mean_return for e in evaluations], "o-", label="evaluation")
@@ -119,7 +120,9 @@ def curve_label(config: dict, varying: list[str]) -> str:
             label += f" {config['target']}"
         elif name not in ("agent", "target"):
             value = config[name]
-            label += f" {name.replace('_', ' ')} {','.join(map(str, value)) if isinstance(value, list) else f'{value:g}' if isinstance(value, float) else value}"
+            shown = (",".join(map(str, value)) if isinstance(value, list)
+                     else f"{value:g}" if isinstance(value, float) else value)
+            label += f" {name.replace('_', ' ')} {shown}"
     return label
 
 
@@ -205,23 +208,30 @@ def draw_comparison(run_dirs: list[Path], out: Path):
                 if panel != title:
                     continue
                 x, _, mean, std = (list(column) for column in zip(*over_seeds(members, metric)))
-                axis.plot(x, mean, color=colours[curve], label=curve, marker="o" if len(x) == 1 else None)  # one point: a dot
+                # one point: a dot
+                axis.plot(x, mean, color=colours[curve], label=curve, marker="o" if len(x) == 1 else None)
                 axis.fill_between(x, [m - s for m, s in zip(mean, std)], [m + s for m, s in zip(mean, std)],
                                   color=colours[curve], alpha=0.2, linewidth=0)
             axis.set(title=title, xlabel="environment steps", ylabel=f"evaluation {name.replace('_', ' ')}")
         for axis in list(axes.flat)[len(panels):]:
             axis.set_visible(False)
         handles = {label: handle for axis in axes.flat for handle, label in zip(*axis.get_legend_handles_labels())}
-        fig.legend(handles.values(), handles.keys(), loc="outside right upper", fontsize="small")  # every panel's curves
+        # every panel's curves
+        fig.legend(handles.values(), handles.keys(), loc="outside right upper", fontsize="small")
         fig.suptitle(f"{name.replace('_', ' ')} of the evaluations, mean ± std over seeds")
         fig.savefig(out / f"{name}.png", dpi=110)
         plt.close(fig)
         written.append(f"{name}.png")
 
-    table = Table(title="Final evaluation, mean ± std over seeds", title_justify="left")
-    for column in ("env", "agent", "seeds", *map(metric_label, metrics), "return (all evaluations)", "wall s per run"):
-        numbers = column not in ("env", "agent")  # a number never breaks across lines; the names wrap instead
-        table.add_column(column, justify="right" if numbers else "left", no_wrap=numbers)
+    seeds = {len(members) for members in groups.values()}
+    table = Table(title=f"Final evaluation, mean ± std over {seeds.pop() if len(seeds) == 1 else 'the'} seeds; "
+                  "all evals: the return averaged over every evaluation", title_justify="left")
+    # the names keep the width of their longest word (at 80 columns, where a pipe leaves a table,
+    # rich would narrow them to nothing); a number never breaks across lines
+    for column, values in (("env", [panel for panel, _ in groups]), ("agent", [curve for _, curve in groups])):
+        table.add_column(column, min_width=min(24, max(len(word) for value in values for word in value.split())))
+    for column in ("seeds", *map(metric_label, metrics), "all evals", "s/run"):
+        table.add_column(column, justify="right", no_wrap=True)
     header = ["env", "agent", "seeds", "steps"]
     for metric in [*metrics, "auc_return"]:
         header += [f"{metric}_mean", f"{metric}_std"]
@@ -234,7 +244,8 @@ def draw_comparison(run_dirs: list[Path], out: Path):
         table.add_row(panel, curve, str(len(members)), *(format_mean_std(m, ms) for m, ms in zip(metrics, finals)),
                       format_mean_std("mean_return", auc), f"{statistics.mean(walls):.0f}")
         rows.append([panel, curve, len(members), members[0].summary["steps"],
-                     *(round(x, 4) for ms in [*finals, auc] for x in ms), round(statistics.mean(walls), 1), round(sum(walls), 1)])
+                     *(round(x, 4) for ms in [*finals, auc] for x in ms), round(statistics.mean(walls), 1),
+                     round(sum(walls), 1)])
     with open(out / "summary.csv", "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(header)
@@ -245,9 +256,9 @@ def draw_comparison(run_dirs: list[Path], out: Path):
         for (panel, curve), members in groups.items():
             points = {metric: {step: point for step, *point in over_seeds(members, metric)} for metric in metrics}
             for step, (seeds, *_) in points["mean_return"].items():
-                writer.writerow([panel, curve, seeds, step, *(round(x, 4) for metric in metrics
-                                                              for x in points[metric].get(step, (0, math.nan, math.nan))[1:])])
+                values = [x for metric in metrics for x in points[metric].get(step, (0, math.nan, math.nan))[1:]]
+                writer.writerow([panel, curve, seeds, step, *(round(x, 4) for x in values)])
     console.print(table)
     total = sum(m.summary["wall_s"] for m in records)
-    console.print(f"{len(records)} runs, {total / 60:.1f} core-minutes of training; wrote "
+    console.print(f"{counted(len(records), 'run')}, {total / 60:.1f} core-minutes of training; wrote "
                   f"{', '.join(str(out / name) for name in [*written, 'summary.csv', 'evaluations.csv'])}")

@@ -82,17 +82,27 @@ def check_replay_memory(jobs: list[Job], workers: int):
              + (f"--jobs {fits} fits" if fits else "one run alone does not fit; lower --buffer-size"))
 
 
+# what a run computes: its env and every man.Config field, but when it checkpoints, which changes none of it
+NOT_COMPARED = {"checkpoint_every"}
+
+
+def run_settings_of(job: Job) -> dict:
+    """Every setting that the run of ``job`` has, by the name that config.json gives it."""
+    settings = {name: value for name, value in job.settings.items() if name not in NOT_COMPARED}
+    return {"env_id": job.env_id, **job.env_kwargs, **settings, "hidden": list(job.settings["hidden"]),
+            "portable_kernels": bool(job.typed.get("portable_kernels", False))}
+
+
 def recorded_value(record: dict, name: str):
-    if name == "hidden":
-        return ",".join(map(str, record["hidden"]))
     return record[name] if name in record else record.get("env_kwargs", {}).get(name)
 
 
 def changed_setting(record: dict, job: Job) -> tuple[str, object] | None:
-    """The first option of ``job`` that the run of ``record`` (its config.json) has another value
-    of, with the job's value; None if the run has the job's settings."""
-    for name, value in job.typed.items():
-        if name not in ("env", "out", "force", "quiet", "log_every", "tensorboard") and recorded_value(record, name) != value:
+    """The first setting that the run of ``job`` would have and the run of ``record`` (its
+    config.json) has another value of, with the job's value; None if the record is this run.
+    Every setting counts, the ones typed and the ones left at their defaults."""
+    for name, value in run_settings_of(job).items():
+        if recorded_value(record, name) != value:
             return name, value
     return None
 

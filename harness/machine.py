@@ -1,6 +1,6 @@
 """What a run's numbers depend on besides its settings and its seed: the versions, the CPU and
-its kernels, and the portable kernels that give the same run on any x86-64 CPU (README:
-'Reproducibility').
+its kernels, and the portable kernels that give the same run on any x86-64 CPU
+(docs/reproducibility.md).
 
 Imports nothing of the harness; of the project, man.
 """
@@ -36,15 +36,16 @@ def cpu_name() -> str:
 def machine(device: str) -> dict:
     """What a run's numbers depend on besides its settings, its seed and ``versions()``: the CPU,
     the vector kernels torch picks on it, the BLAS, the variables that change either, and the
-    device (README: 'Reproducibility'). A seed repeats a run bit for bit where all of it is the same."""
+    device (docs/reproducibility.md). A seed repeats a run bit for bit where all of it is the same."""
     config = torch.__config__.show()
     blas = re.search(r"BLAS_INFO=(\w+)", config)
     mkl = re.search(r"Math Kernel Library Version ([\w.]+)", config)
     return {"cpu": cpu_name(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-            "blas": (blas.group(1) if blas else "?") + (f" {mkl.group(1)}" if mkl and blas and blas.group(1) == "mkl" else ""),
+            "blas": (blas.group(1) if blas else "?")
+            + (f" {mkl.group(1)}" if mkl and blas and blas.group(1) == "mkl" else ""),
             **{name: os.environ[name] for name in KERNEL_VARIABLES if name in os.environ}, "device": device}
 
-# the variables that choose torch's vector kernels and MKL's code path (README: 'Reproducibility')
+# the variables that choose torch's vector kernels and MKL's code path (docs/reproducibility.md)
 KERNEL_VARIABLES = ("ATEN_CPU_CAPABILITY", "MKL_CBWR")
 
 
@@ -55,7 +56,8 @@ def other_machine(record: dict, device: str) -> str | None:
     there = {**record.get("versions", {}), **record.get("machine", {})}
     if "machine" not in record:
         return None  # a run from before man recorded it
-    changed = [f"{name} {there.get(name, 'unset')}, here {here.get(name, 'unset')}" for name in sorted(set(here) | set(there))
+    changed = [f"{name} {there.get(name, 'unset')}, here {here.get(name, 'unset')}"
+               for name in sorted(set(here) | set(there))
                if name not in ("python", "man", "device") and here.get(name) != there.get(name)]
     return "; ".join(changed) or None
 

@@ -61,7 +61,7 @@ def table_i_score(run_dir: Path, record: dict, policy: str, episodes: int, devic
 
 
 def table_i(run_dirs: list[Path], policy: str, episodes: int, device: str, csv_out: Path | None):
-    """Score each run under Table I's evaluation and print them as Table I (README: 'Atari');
+    """Score each run under Table I's evaluation and print them as Table I (docs/atari.md);
     runs that differ in a setting other than the game and the seed get columns of their own."""
     torch.set_num_threads(1)
     records = []
@@ -79,7 +79,8 @@ def table_i(run_dirs: list[Path], policy: str, episodes: int, device: str, csv_o
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                   console=console, transient=True) as progress:
         for run in records:
-            label = curve_label(run.config, varying) + (" shared torso" if run.config.get("shared_torso") and "shared_torso" not in varying else "")
+            shared = run.config.get("shared_torso") and "shared_torso" not in varying
+            label = curve_label(run.config, varying) + (" shared torso" if shared else "")
             score = table_i_score(run.run_dir, run.config, policy, episodes, device, progress)
             ours.setdefault((run.config["env_kwargs"]["game"], label), []).append((score, run.summary["steps"]))
     agents = list(dict.fromkeys(label for _, label in sorted(ours, key=lambda key: key[1])))
@@ -94,7 +95,8 @@ def table_i(run_dirs: list[Path], policy: str, episodes: int, device: str, csv_o
             steps[game, agent] = sorted({n for _, n in runs})
     weights = "the best evaluation's weights (best.pt)" if policy == "best" else "the final weights (model.pt)"
     table = Table(title=f"Table I: human-normalised score, %. Ours: {weights}, {episodes} fresh episodes each, "
-                        f"no-op starts, ε {TABLE_I_EPSILON}, at most 5 minutes (paper: DQN/DDQN 50M frames, MAN 10M agent steps)",
+                        f"no-op starts, ε {TABLE_I_EPSILON}, at most 5 minutes (paper: DQN/DDQN 50M frames, MAN 10M "
+                        "agent steps)",
                   title_justify="left")
     table.add_column("game", style="bold")
     for column in columns:
@@ -102,16 +104,19 @@ def table_i(run_dirs: list[Path], policy: str, episodes: int, device: str, csv_o
     table.add_column("our agent steps")
     rows = []
     for game in games:
-        labels = [f"{agent}: {', '.join(f'{n:,}' for n in steps[game, agent])}" + (" (short run)" if steps[game, agent] and max(steps[game, agent]) < PAPER_STEPS else "")
+        labels = [f"{agent}: {', '.join(f'{n:,}' for n in steps[game, agent])}"
+                  + (" (short run)" if steps[game, agent] and max(steps[game, agent]) < PAPER_STEPS else "")
                   for agent in agents if steps[game, agent]]
         rows.append([game, *cells[game], "; ".join(labels)])
     for name, reduce in (("mean", statistics.mean), ("median", statistics.median)):
-        values = [reduce([cells[g][i] for g in games if not math.isnan(cells[g][i])] or [math.nan]) for i in range(len(columns))]
+        values = [reduce([cells[g][i] for g in games if not math.isnan(cells[g][i])] or [math.nan])
+                  for i in range(len(columns))]
         rows.append([f"{name} ({len(games)} games)", *values, ""])
     for row in rows:
         table.add_row(row[0], *(f"{v:.1f}" if not math.isnan(v) else "–" for v in row[1:-1]), row[-1])
     console.print(table)
-    console.print(f"paper, all 12 games: mean DQN {envs.PAPER_TABLE_I_MEAN['dqn']} %, DDQN {envs.PAPER_TABLE_I_MEAN['ddqn']} %, "
+    console.print(f"paper, all 12 games: mean DQN {envs.PAPER_TABLE_I_MEAN['dqn']} %, DDQN "
+                  f"{envs.PAPER_TABLE_I_MEAN['ddqn']} %, "
                   f"MAN {envs.PAPER_TABLE_I_MEAN['man']} %; median {envs.PAPER_TABLE_I_MEDIAN['dqn']} / "
                   f"{envs.PAPER_TABLE_I_MEDIAN['ddqn']} / {envs.PAPER_TABLE_I_MEDIAN['man']} %")
     if csv_out is not None:

@@ -1,4 +1,4 @@
-"""A run folder (README: 'The run folder'): the one place that names its files, reads and
+"""A run folder (docs/runs.md): the one place that names its files, reads and
 writes config.json and summary.json, saves checkpoints and weights atomically, and rebuilds a
 run's agent from them (``load``, 'man eval', 'man report').
 
@@ -30,19 +30,22 @@ from harness.environments import eval_env_kwargs, make_env
 from harness.errors import fail
 from harness.settings import recorded_settings
 
-RUN_FILES = ("config.json", "metrics.csv", "eval.csv", "summary.json", "model.pt", "best.pt", "curve.png", "checkpoint.pt")
+RUN_FILES = ("config.json", "metrics.csv", "eval.csv", "summary.json", "model.pt", "best.pt", "curve.png",
+             "checkpoint.pt")
 WEIGHTS = {"final": "model.pt", "best": "best.pt"}  # the weights file of each policy of a run
 
 
 class RunFolder:
-    """A run folder (README: 'The run folder'): the one place that names its files and reads
+    """A run folder (docs/runs.md): the one place that names its files and reads
     and writes config.json and summary.json, for train, eval, report, compare and plot."""
 
     def __init__(self, path):
         self.path = Path(path)
         (self.config, self.metrics, self.evals, self.summary, self.model, self.best, self.curve,
          self.checkpoint) = (self.path / name for name in RUN_FILES)
-        self.log, self.tensorboard = self.path / "train.log", self.path / "tensorboard"  # man compare's; --tensorboard's
+        # man compare's; --tensorboard's
+        self.log, self.tensorboard = self.path / "train.log", self.path / "tensorboard"
+        self.plots = self.path / "plot"  # 'man plot RUN_DIR' of one run
         self.stop = self.path / "stop"  # man compare --ray: the driver's Ctrl-C, for the run's task
 
     @classmethod
@@ -68,6 +71,7 @@ class RunFolder:
         except OSError as error:
             fail(f"--out {out}: cannot make the run folder ({error.strerror})")
         folder = cls(out)
+        folder.check_writable("--out ")
         holding.enter_context(folder.held())  # --force on a run still going: refused, its files kept
         folder.clear()  # --force: nothing of the old run may survive beside the new one
         return folder
@@ -104,11 +108,23 @@ class RunFolder:
     def finished(self) -> bool:
         return self.config.is_file() and self.summary.is_file()
 
+    def check_writable(self, prefix: str = ""):
+        """A usage error, before anything is written, if the folder cannot take a file (its
+        permissions, a read-only disk), where the run's first file would fail with a traceback."""
+        probe = self.path / ".man-can-write"
+        try:
+            probe.touch()
+            probe.unlink()
+        except OSError as error:
+            fail(f"{prefix}{self.path}: cannot write in this folder ({error.strerror})")
+
     def clear(self):
-        """Delete the files of a run, so that nothing of an old one survives beside a new one."""
+        """Delete the files of a run, so that nothing of an old one survives beside a new one:
+        its own, its TensorBoard log and what 'man plot' drew of it."""
         for name in RUN_FILES:
             (self.path / name).unlink(missing_ok=True)
         shutil.rmtree(self.tensorboard, ignore_errors=True)
+        shutil.rmtree(self.plots, ignore_errors=True)
 
     def read(self, file: Path, prefix: str = "") -> tuple[dict, dict]:
         """config.json and ``file`` (a torch file of this folder), or a usage error (starting
@@ -236,10 +252,11 @@ def evaluation_env(record: dict, render_mode: str | None = None) -> gym.Env:
 
 
 def load(run_dir: str | Path, policy: str = "final", device: str = "cpu") -> TrainedRun:
-    """A trained agent in Python, as 'man eval' plays it (README: 'Python API')::
+    """A trained agent in Python, as 'man eval' plays it (docs/python.md)::
 
         agent, env, config, _ = cli.load("runs/maze-man-TIME")
-        man.evaluate(agent, env, config.eval_episodes, config.eval_seed, config.eval_epsilon, min_steps=config.eval_steps)
+        man.evaluate(agent, env, config.eval_episodes, config.eval_seed, config.eval_epsilon,
+                     min_steps=config.eval_steps)
 
     A run folder that is missing a file, or does not fit this version, is a ValueError."""
     if policy not in WEIGHTS:

@@ -1,7 +1,7 @@
 """The settings of a run, declared once: every ``man.Config`` field is an option of ``man train``
 whose default, type and help come from the field (its docstring's first paragraph), and whose
-panel and bounds come from its ``man.setting``; the README's table of options is drawn from the
-same command (``options_table``; a test holds the README to it). Then what a run's options
+panel and bounds come from its ``man.setting``; the table of options in docs/agents.md is drawn
+from the same command (``options_table``; a test holds the page to it). Then what a run's options
 resolve to: its env id and kwargs and its ``man.Config`` settings.
 
 Imports, of the harness, errors and environments; of the project, man.
@@ -52,14 +52,15 @@ def field_docs(cls=man.Config) -> dict[str, str]:
     body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
     docs = {}
     for statement, following in zip(body, body[1:]):
-        if isinstance(statement, ast.AnnAssign) and isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant):
+        if isinstance(statement,
+                      ast.AnnAssign) and isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant):
             docs[statement.target.id] = inspect.cleandoc(following.value.value)
     return docs
 
 
 def help_of(name: str) -> str:
     """The help of field ``name``: the first paragraph of its docstring, on one line, with its
-    ``literals`` as `literals` (the markdown of --help and of the README)."""
+    ``literals`` as `literals` (the markdown of --help and of docs/agents.md)."""
     first = field_docs()[name].split("\n\n")[0]
     return re.sub(r"``([^`]+)``", r"`\1`", " ".join(first.split()))
 
@@ -72,7 +73,8 @@ def config_parameters() -> list[inspect.Parameter]:
     parameters = []
     for field in dataclasses.fields(man.Config):
         default = COMMAND_DEFAULTS.get(field.name, getattr(MAZE_DEFAULTS, field.name))
-        kind = CHOICE_TYPES.get(field.name) or {"int": int, "float": float, "str": str, "bool": bool}.get(field.type, str)
+        kind = CHOICE_TYPES.get(field.name) or {"int": int, "float": float, "str": str,
+                                                "bool": bool}.get(field.type, str)
         flag = [f"--{field.name.replace('_', '-')}"] if kind is bool else []
         if field.name == "hidden":
             default = ",".join(map(str, default))
@@ -80,7 +82,8 @@ def config_parameters() -> list[inspect.Parameter]:
         limits = {"min": field.metadata["at_least"], "max": field.metadata["at_most"]} if kind in (int, float) else {}
         option = typer.Option(default, *flag, help=help_of(field.name), rich_help_panel=field.metadata["panel"],
                               **{key: value for key, value in limits.items() if value is not None})
-        parameters.append(inspect.Parameter(field.name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=kind))
+        parameters.append(inspect.Parameter(field.name, inspect.Parameter.KEYWORD_ONLY, default=option,
+                                            annotation=kind))
     return parameters
 
 
@@ -105,7 +108,8 @@ def parse_hidden(text: str) -> tuple[int, ...]:
     try:
         widths = tuple(int(w) for w in text.split(","))
     except ValueError:
-        raise typer.BadParameter(f"{text!r} is not a comma-separated list of widths, e.g. 256,512,256", param_hint="'--hidden'")
+        raise typer.BadParameter(f"{text!r} is not a comma-separated list of widths, e.g. 256,512,256",
+                                 param_hint="'--hidden'")
     if min(widths) < 1:
         raise typer.BadParameter(f"{text!r}: every width must be at least 1", param_hint="'--hidden'")
     return widths
@@ -129,7 +133,7 @@ def run_settings(params: dict, given: set[str]) -> tuple[str, dict, dict]:
     its options (``params``: every option's value; ``given``: the names of those typed)."""
     env, preset = params["env"], option_value(params["preset"])
     if preset == "paper" and env != "maze":
-        fail(f"--preset paper is the maze's; {env!r} trains with its own defaults (README: 'Environments')")
+        fail(f"--preset paper is the maze's; {env!r} trains with its own defaults (docs/environments.md)")
     env_options = {name: option_value(params[name]) for names in (*ENV_OPTIONS.values(), ID_OPTIONS) for name in names}
     env_options.update({name: value for name, value in PRESET_ENV_OPTIONS.get(preset, {}).items() if name not in given})
     env_id, env_kwargs = env_spec(env, env_options, given & set(env_options))
@@ -149,7 +153,7 @@ def recorded_settings(record: dict) -> dict:
 
 
 def options_table(command) -> str:
-    """The README's table of the options of a click ``command`` ('man train'): a row per option,
+    """The table of the options of a click ``command`` ('man train') in docs/agents.md: a row per option,
     its names, its default as --help shows it (the maze's), and its help."""
     rows = ["| option | default | meaning |", "|---|---|---|"]
     for param in command.params:

@@ -86,7 +86,7 @@ def resumed_plan(run_dir: Path, params: dict, given: set[str]) -> RunPlan | None
              "--keep-checkpoint/--drop-checkpoint may be given")
     steps = params["steps"] if "steps" in given else record["steps"]
     if steps < record["steps"]:
-        fail(f"--steps {steps} is below the run's {record['steps']}: a resumed run can only be lengthened")
+        fail(f"--steps {steps:,} is below the run's {record['steps']:,}: a resumed run can only be lengthened")
     if folder.summary.is_file() and state["step"] >= steps:
         typer.echo(f"{run_dir} is a finished run of {state['step']:,} steps: nothing to continue, nothing changed "
                    "(--steps N, larger, lengthens it)")
@@ -108,7 +108,7 @@ def make_trainer(plan: RunPlan, resume: Path | None) -> tuple[man.Trainer, gym.E
              "torch starts; the man command sets them itself, and here torch started without them")
     torch.set_num_threads(plan.threads)
     # denormal floats computed as 0: late in a run Adam's moments hold some, which x86 CPUs
-    # compute many times slower (README: 'Speed'): MAN late in a HalfCheetah run 1.05-1.07x
+    # compute many times slower (docs/speed.md): MAN late in a HalfCheetah run 1.05-1.07x
     torch.set_flush_denormal(True)
     train_env = make_env(plan.env_id, plan.env_kwargs)
     eval_env = make_env(plan.env_id, eval_env_kwargs(plan.env, plan.env_kwargs))
@@ -119,7 +119,8 @@ def make_trainer(plan: RunPlan, resume: Path | None) -> tuple[man.Trainer, gym.E
         fail(str(error))
     if plan.state is not None:
         if plan.state.get("env_id") != plan.env_id:
-            fail(f"--resume {resume}: the checkpoint comes from env {plan.state.get('env_id')!r}, the run's config.json says {plan.env_id!r}")
+            fail(f"--resume {resume}: the checkpoint comes from env {plan.state.get('env_id')!r}, the run's "
+                 f"config.json says {plan.env_id!r}")
         try:
             trainer.load_state_dict(plan.state)
         except (ValueError, KeyError, RuntimeError) as error:
@@ -157,7 +158,8 @@ def run_live(run_dir: Path, plan: RunPlan, trainer: man.Trainer, train_env, quie
     progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), SpeedColumn(),
                         TimeRemainingColumn(), console=console) if live_display else None
     task = progress.add_task(plan.title, total=config.steps, completed=trainer.step) if progress else None
-    monitor = Monitor(run_dir, trainer, progress, task, names, (state["metrics"], state["evals"]) if state else ([], []),
+    monitor = Monitor(run_dir, trainer, progress, task, names,
+                      (state["metrics"], state["evals"]) if state else ([], []),
                       state.get("best") if state else None, state.get("wall_s", 0.0) if state else 0.0,
                       clipped, log_every if plain_lines else None,
                       tensorboard_writer()(run_dir, trainer.step) if plan.tensorboard else None)
@@ -182,7 +184,8 @@ def run_live(run_dir: Path, plan: RunPlan, trainer: man.Trainer, train_env, quie
         if final is None:  # Ctrl-C or SIGTERM: the current step is done, save it
             monitor.close()
             save_checkpoint(run_dir, trainer, monitor)
-            typer.echo(f"interrupted at step {trainer.step:,}; checkpoint written. Resume with: man train --resume {run_dir}", err=True)
+            typer.echo(f"interrupted at step {trainer.step:,}; checkpoint written. Resume with: man train --resume "
+                       f"{run_dir}", err=True)
             raise typer.Exit(128 + interrupted[0])
     except man.Diverged as error:
         kept = (f"the last good checkpoint is kept in {run_dir}" if RunFolder(run_dir).checkpoint.is_file()
@@ -206,7 +209,8 @@ def write_results(run_dir: Path, plan: RunPlan, trainer: man.Trainer, monitor: M
     save_torch(trainer.agent.state_dict(), folder.model)
     steps_done = trainer.step - (plan.state["step"] if plan.state else 0)  # in this part
     wall_s = monitor.wall_s()  # the whole run's, every part of it
-    summary = {"success_rate": None if math.isnan(final.success_rate) else final.success_rate, "mean_return": final.mean_return,
+    summary = {"success_rate": None if math.isnan(final.success_rate) else final.success_rate,
+               "mean_return": final.mean_return,
                "eval_episodes": final.episodes, "steps": trainer.step, "episodes": trainer.episode,
                "best_step": monitor.best.step, "best_mean_return": monitor.best.mean_return,
                "wall_s": round(wall_s, 2), **({"wall_s_resumed": round(part_s, 2)} if plan.state else {}),
@@ -240,8 +244,15 @@ def run(params: dict, given: set[str], interrupted: list[int]):
         if interrupted:  # in the seconds of making the envs and the agent: nothing is written yet
             typer.echo("man train: interrupted before training started; nothing was written", err=True)
             raise typer.Exit(128 + interrupted[0])
+        if resume is not None:
+            RunFolder(resume).check_writable("--resume ")
         run_dir = resume if resume is not None else RunFolder.make_new(out, plan.env, trainer.config.agent,
                                                                        params["force"], holding).path
+        config = trainer.config
+        if config.steps <= config.learning_starts:
+            typer.echo(f"warning: --steps {config.steps:,} ends within the burn-in (--learning-starts "
+                       f"{config.learning_starts:,}): no update is made, and the evaluations are of the untrained "
+                       "networks", err=True)
         write_config(run_dir, plan, trainer.config)
         final, monitor, part_s = run_live(run_dir, plan, trainer, train_env, params["quiet"], params["log_every"],
                                           interrupted)

@@ -18,9 +18,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from _common import command_line, maze, random_transitions, save, show, states
 
 import man
-from _common import command_line, maze, random_transitions, save, show, states
 
 NAME = "chain_rule"
 

@@ -20,9 +20,19 @@ with a constant α the greedy policy keeps changing.
 """
 
 import numpy as np
-
-from _common import (agents, command_line, episode, greedy_success, learning_curves, max_error, maze, random_transitions,
-                     save, show, value_iteration)
+from _common import (
+    agents,
+    command_line,
+    episode,
+    greedy_success,
+    learning_curves,
+    max_error,
+    maze,
+    random_transitions,
+    save,
+    show,
+    value_iteration,
+)
 
 NAME = "convergence"
 
@@ -50,7 +60,8 @@ def run(out, seed=0, quick=False):
                 rows.append({"behaviour": behaviour, "agent": name, "updates": done,
                              "max_error": max_error(agent, v_star), "greedy_success": greedy_success(agent, env)})
     plot(rows, f"{dims}-D maze of size {size}, γ = {gamma}, α = {alpha}, ε = {epsilon}", out)
-    show(f"Convergence to V* after {budget:,} updates (max V* = {max(v_star.values()):.1f})", rows[points - 1 :: points])
+    show(f"Convergence to V* after {budget:,} updates (max V* = {max(v_star.values()):.1f})",
+         rows[points - 1 :: points])
     return rows
 
 

@@ -24,9 +24,20 @@ tables that see the earlier sub-actions (and flat Q-learning) solve it.
 import itertools
 
 import numpy as np
+from _common import (
+    agents,
+    command_line,
+    episode,
+    greedy_returns,
+    learning_curves,
+    maze,
+    save,
+    show,
+    state,
+    value_iteration,
+)
 
 import man
-from _common import agents, command_line, episode, greedy_returns, learning_curves, maze, save, show, state, value_iteration
 
 NAME = "coupled"
 COUPLINGS = {"uncoupled": None, "one axis per step": 1}  # the maze's max_moving
@@ -71,7 +82,8 @@ def run(out, seed=0, quick=False):
             for point in range(1, points + 1):
                 while done < budget * point // points:
                     done += episode(agent, env)[1]
-                rows.append({"maze": coupling, "agent": name, "updates": done, **score(agent, env, gamma, optimal.v_star)})
+                rows.append({"maze": coupling, "agent": name, "updates": done,
+                             **score(agent, env, gamma, optimal.v_star)})
     plot(rows, f"{dims}-D maze of size {size}, γ = {gamma}, α = {alpha}, ε = {epsilon}", out)
     show(f"Coupled sub-actions: the greedy policy after {budget:,} updates (shortfall: mean V* − V^greedy)",
          [r for r in rows if r["agent"] == "exact DP" or r["updates"] >= budget])
@@ -79,7 +91,8 @@ def run(out, seed=0, quick=False):
 
 
 def plot(rows, title, out):
-    fig = learning_curves([r for r in rows if r["agent"] != "exact DP"], "maze", "shortfall", "mean V*(s) − V^greedy(s)",
+    fig = learning_curves([r for r in rows if r["agent"] != "exact DP"], "maze", "shortfall",
+                          "mean V*(s) − V^greedy(s)",
                           "symlog", f"Coupled sub-actions: {title}")
     save(out, NAME, rows, fig)
 

@@ -14,9 +14,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from _common import command_line, episode, greedy_success, maze, save, show
 
 import man
-from _common import command_line, episode, greedy_success, maze, save, show
 
 NAME = "speed_vs_dims"
 LEARNERS = {"MA-Q paper": lambda d, s: man.TabularMAQ((3,) * d, 0.5, 0.9, 0.2, "paper", s),

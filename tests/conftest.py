@@ -1,7 +1,6 @@
 import signal
 
 import pytest
-
 import torch
 
 # These nets are small: one thread is the fastest on a 2-core CPU (see README, "Speed").

@@ -6,9 +6,10 @@
     python tests/mutate.py --list          # names and what each one breaks
 
 Each mutant is a small source edit of one file (``man.py``, ``envs.py``, ``cli.py``, a module
-of ``harness/`` or a benchmark: an exact text and its replacement), applied to a throw-away copy of the checkout (every file git tracks or would
-track). The copy then runs ``python -m pytest -x`` with the project's own settings, so the
-``slow`` tests stay out, exactly as the README's test command. A mutant names the tests most
+of ``harness/`` or a benchmark: an exact text and its replacement), applied to a throw-away copy of
+the checkout (every file git tracks or would track). The copy then runs ``python -m pytest -x``
+with the project's own settings, so the ``slow`` tests stay out, exactly as the README's test
+command. A mutant names the tests most
 likely to catch it; those run first, and only if they all pass does the whole default run
 follow. The hint only orders the work: a mutant counts as caught when any test of the
 default run fails, and as missed only when the whole default run passes; but a mutant marked
@@ -76,7 +77,8 @@ MUTANTS = [
     mutant("target-copy-before-count", "the hard copy is judged before the update is counted", "man.py",
            "        self.updates += 1\n        update_target(self.q_target, self.q_online, self.updates,",
            "        update_target(self.q_target, self.q_online, self.updates + 0,", DEEP,
-           more=(("        return loss.item()\n\n    def valid(", "        self.updates += 1\n        return loss.item()\n\n    def valid("),)),
+           more=(("        return loss.item()\n\n    def valid(", "        self.updates += 1\n        return "
+                                                                  "loss.item()\n\n    def valid("),)),
     # -- no bootstrapping -----------------------------------------------------------------
     mutant("dqn-gamma-ignored", "DQN's target ignores γ (γ = 1)", "man.py",
            "return r + gamma * (1 - terminated) * q_next_target.max(dim=-1).values",
@@ -134,14 +136,20 @@ MUTANTS = [
            DEEP, LEARNING),
     # -- the enriched state ---------------------------------------------------------------
     mutant("codes-dropped-acting", "acting (one observation) never writes a^k into u^{k+1}", "man.py",
-           "            if self.enriched:\n                f.u.scatter_(", "            if self.enriched and f.phi.shape[1] > 1:\n                f.u.scatter_(", DEEP),
+           "            if self.enriched:\n                f.u.scatter_(", "            if self.enriched and "
+                                                                           "f.phi.shape[1] > 1:\n                "
+                                                                           "f.u.scatter_(", DEEP),
     mutant("chain-cache-kept-across-chains", "the stacked level reuses the enriched state of another chain", "man.py",
-           " or any(seen is not a_i for seen, a_i in zip(f.coded, a)):", ":", DEEP),
-    mutant("codes-raw-acting", "the chains (acting and the greedy chain) feed a^k as a raw integer, not one-hot", "man.py",
+           " or any(seen is not a_i for seen, a_i in zip(f.coded, a)):", ":",
+           "tests/test_deep.py::test_one_encoding_serves_any_prefix_in_any_order"),
+    mutant("codes-raw-acting", "the chains (acting and the greedy chain) feed a^k as a raw integer, not one-hot",
+           "man.py",
            "f.u.scatter_(1, (self.offsets[i] + a[i])[:, None], 1.0)",
            "f.u[:, self.offsets[i]] = a[i].to(f.u.dtype)", DEEP),
     mutant("codes-dropped-greedy", "the greedy chain of a batch never writes A^k into u^{k+1}", "man.py",
-           "            if self.enriched:\n                f.u.scatter_(", "            if self.enriched and f.phi.shape[1] == 1:\n                f.u.scatter_(", DEEP),
+           "            if self.enriched:\n                f.u.scatter_(", "            if self.enriched and "
+                                                                           "f.phi.shape[1] == 1:\n                "
+                                                                           "f.u.scatter_(", DEEP),
     mutant("codes-dropped-training", "the enriched state of training has no codes", "man.py",
            "        codes.scatter_(1, a[:, :-1] + self.code_offsets, 1.0)  # (B, codes): a^{1:n-1}",
            "        pass", DEEP),
@@ -153,12 +161,15 @@ MUTANTS = [
            "        codes = codes[None].expand(self.n, -1, -1)", DEEP),
     # -- the readings of the MAN target ---------------------------------------------------
     mutant("paper-uses-own-prefix", "the paper reading uses the transition's own prefix", "man.py",
-           "    if target == \"paper\":\n        return reference_man_target(q_online, q_target, r, s_next, terminated, gamma)",
-           "    if target == \"paper\":\n        return man_target(r, terminated, gamma, double_q(q_online(s_next, a), q_target(s_next, a)).T)",
+           "    if target == \"paper\":\n        return reference_man_target(q_online, q_target, r, s_next, "
+           "terminated, gamma)",
+           "    if target == \"paper\":\n        return man_target(r, terminated, gamma, double_q(q_online(s_next, a), "
+           "q_target(s_next, a)).T)",
            DEEP),
     mutant("code-uses-greedy-prefix", "the code reading uses the greedy chain", "man.py",
            "    if target == \"code\":\n        return man_target(r, terminated, gamma, v_next)",
-           "    if target == \"code\":\n        return reference_man_target(q_online, q_target, r, s_next, terminated, gamma)",
+           "    if target == \"code\":\n        return reference_man_target(q_online, q_target, r, s_next, terminated, "
+           "gamma)",
            DEEP),
     mutant("tabular-paper-uses-own-prefix", "the tabular paper reading uses the transition's own prefix", "man.py",
            "prefix = self.act(next_state, explore=False)",
@@ -173,10 +184,12 @@ MUTANTS = [
     mutant("tabular-branch-sees-prefix", "the tabular branch's rows are the enriched state", "man.py",
            "        return state  # not u^k", "        return state, tuple(prefix)  # not u^k", TABULAR),
     mutant("tabular-branch-one-level", "the tabular branch bootstraps from its first table only", "man.py",
-           "v_next = torch.as_tensor(self.values(next_state, action))", "v_next = torch.as_tensor(self.values(next_state, ()))", TABULAR),
+           "v_next = torch.as_tensor(self.values(next_state, action))",
+           "v_next = torch.as_tensor(self.values(next_state, ()))", TABULAR),
     mutant("tabular-targets-after-update", "the tabular update changes Q^1 before computing y^2", "man.py",
            "        y = self.targets(state, action, reward, next_state, terminated)\n        for k in range(self.n):\n",
-           "        for k in range(self.n):\n            y = self.targets(state, action, reward, next_state, terminated)\n",
+           "        for k in range(self.n):\n            y = self.targets(state, action, reward, next_state, "
+           "terminated)\n",
            TABULAR),
     # -- Double DQN -------------------------------------------------------------------------
     mutant("double-q-selects-by-target", "Double DQN's argmax is taken over the target values", "man.py",
@@ -189,7 +202,8 @@ MUTANTS = [
            "ddqn_target(r, terminated, gamma, q_online(s_next, a)[0], q_target(s_next, a)[0])",
            "ddqn_target(r, terminated, gamma, q_online(s_next, a)[0], q_online(s_next, a)[0])", DEEP),
     mutant("dqn-evaluates-by-online", "the dqn agent's max is over the online net", "man.py",
-           "dqn_target(r, terminated, gamma, q_target(s_next, a)[0])", "dqn_target(r, terminated, gamma, q_online(s_next, a)[0])",
+           "dqn_target(r, terminated, gamma, q_target(s_next, a)[0])", "dqn_target(r, terminated, gamma, "
+                                                                       "q_online(s_next, a)[0])",
            DEEP),
     mutant("greedy-chain-by-target", "the paper reading's greedy chain at s' is the target net's", "man.py",
            "    A = greedy_chain(q_online, s_next)\n    return man_target(",
@@ -219,7 +233,8 @@ MUTANTS = [
            "s = self.state(np.asarray(obs)[None], None if mask is None else np.asarray(mask)[None])",
            "s = self.state(np.asarray(obs)[None], None)", DEEP),
     mutant("act-explore-mask-ignored", "exploration draws among all actions, the forbidden ones too", "man.py",
-           "        return features.valid[k, :, : self.nvec[k]]", "        return features.valid[k, :, : self.nvec[k]] | True", DEEP),
+           "        return features.valid[k, :, : self.nvec[k]]", "        return features.valid[k, :, : self.nvec[k]] "
+                                                                  "| True", DEEP),
     mutant("eval-mask-ignored", "evaluation acts without the env's mask", "man.py",
            "agent.act(obs, explore=False, mask=env_mask(info))", "agent.act(obs, explore=False, mask=None)",
            TRAINING, STACK),
@@ -228,14 +243,16 @@ MUTANTS = [
            "self.mask_next[i] = True if terminated else mask_next", "self.mask_next[i] = mask_next", REPLAY),
     # -- exploration and evaluation -------------------------------------------------------
     mutant("epsilon-never-applied", "acting is always greedy", "man.py",
-           "        if rng.random() < epsilon:\n            allowed", "        if rng.random() < 0.0:\n            allowed",
+           "        if rng.random() < epsilon:\n            allowed", "        if rng.random() < 0.0:\n            "
+                                                                      "allowed",
            DEEP, TRAINING),
     mutant("joint-exploration-per-sub-action", "explore='joint' still draws once per sub-action", "man.py",
            '            if self.config.explore == "joint":', "            if False:", DEEP),
     mutant("joint-exploration-never", "explore='joint' never explores", "man.py",
            "epsilon = float(self.rng.random() < self.epsilon)", "epsilon = 0.0", DEEP),
     mutant("epsilon-schedule-no-end", "ε decays to 0, not to its end value", "man.py",
-           "start + (end - start) * min(step / duration, 1.0)", "start + (0.0 - start) * min(step / duration, 1.0)", TRAINING),
+           "start + (end - start) * min(step / duration, 1.0)", "start + (0.0 - start) * min(step / duration, 1.0)",
+           TRAINING),
     mutant("epsilon-schedule-no-floor", "ε keeps falling past its end value", "man.py",
            "start + (end - start) * min(step / duration, 1.0)", "start + (end - start) * (step / duration)", TRAINING),
     mutant("epsilon-schedule-not-used", "the loop never schedules ε (stays at 1)", "man.py",
@@ -252,7 +269,8 @@ MUTANTS = [
            "                self.step - c.learning_starts, c.eps_start, c.eps_end, c.eps_decay_steps)",
            "                self.step, c.eps_start, c.eps_end, c.eps_decay_steps)", TRAINING),
     mutant("flat-head-not-checked", "a flat head too large for the machine is allocated anyway", "man.py",
-           "            check_flat_head(self.nvec[0], config.hidden[-1], memory_bytes(self.device))", "            pass", DEEP),
+           "            check_flat_head(self.nvec[0], config.hidden[-1], memory_bytes(self.device))",
+           "            pass", DEEP),
     mutant("flat-head-one-copy-fewer", "the flat head's memory counts four copies, not five", "man.py",
            "need = 5 * 4 * joint_actions * (width + 1)", "need = 4 * 4 * joint_actions * (width + 1)",
            DEEP),
@@ -272,21 +290,24 @@ MUTANTS = [
     mutant("loss-huber-is-mse", "the Huber loss is MSE", "man.py",
            'td_loss = F.smooth_l1_loss if loss == "huber" else F.mse_loss', "td_loss = F.mse_loss", DEEP),
     mutant("loss-q-of-wrong-action", "Q^k(u^k, ·) is read at a^1 for every level", "man.py",
-           "    q_taken = taken(q_online(s, a), a)", "    q_taken = taken(q_online(s, a), a[:, :1].expand_as(a))", DEEP),
+           "    q_taken = taken(q_online(s, a), a)", "    q_taken = taken(q_online(s, a), a[:, :1].expand_as(a))",
+           DEEP),
     mutant("gradient-reaches-target", "the target is not detached: the target nets get gradients",
            "man.py", "@torch.no_grad()\ndef reference_targets(", "def reference_targets(", DEEP,
            more=(("self.q_target = copy.deepcopy(self.q_online).requires_grad_(False)",
                   "self.q_target = copy.deepcopy(self.q_online)"),)),
     # -- replay -----------------------------------------------------------------------------
     mutant("replay-samples-unwritten", "sampling draws slots never written", "man.py",
-           "        i = rng.integers(self.size, size=batch_size)", "        i = rng.integers(self.capacity, size=batch_size)",
+           "        i = rng.integers(self.size, size=batch_size)", "        i = rng.integers(self.capacity, "
+                                                                   "size=batch_size)",
            REPLAY),
     mutant("replay-wrap-off-by-one", "the ring wraps one slot early", "man.py",
            "        self.pos = (i + 1) % self.capacity", "        self.pos = (i + 1) % (self.capacity - 1)", REPLAY),
     mutant("replay-size-past-capacity", "the size grows past the capacity", "man.py",
            "        self.size = min(self.size + 1, self.capacity)\n\n    def sample(self, batch_size, rng) -> Batch:\n"
            "        i = rng",
-           "        self.size = min(self.size + 1, self.capacity + 1)\n\n    def sample(self, batch_size, rng) -> Batch:\n"
+           "        self.size = min(self.size + 1, self.capacity + 1)\n\n    def sample(self, batch_size, rng) -> "
+           "Batch:\n"
            "        i = rng", REPLAY),
     mutant("replay-stores-s-as-next", "s' is stored as s", "man.py",
            "np.ravel(s), a, r, np.ravel(s_next), terminated)", "np.ravel(s), a, r, np.ravel(s), terminated)", REPLAY),
@@ -337,7 +358,8 @@ MUTANTS = [
     mutant("maze-relative-sign", "the relative observation is position - target", "envs.py",
            "(self.target - self.position) / (self.size - 1)", "(self.position - self.target) / (self.size - 1)", ENVS),
     mutant("maze-relative-scale", "the relative observation is scaled like a coordinate", "envs.py",
-           "(self.target - self.position) / (self.size - 1)", "(self.target - self.position) * (2.0 / (self.size - 1))", ENVS),
+           "(self.target - self.position) / (self.size - 1)", "(self.target - self.position) * (2.0 / (self.size - 1))",
+           ENVS),
     mutant("maze-relative-ignored", "obs='relative' gives the paper's observation", "envs.py",
            '        if self.obs == "relative":\n            cells', '        if False:\n            cells', ENVS),
     mutant("maze-goal-reward", "reaching the target pays 10, not 100", "envs.py",
@@ -347,13 +369,15 @@ MUTANTS = [
     mutant("config-accepts-non-finite", "Config.validate lets inf and nan through", "man.py",
            "if isinstance(x, float) and not math.isfinite(x):", "if False:", "tests/test_cli.py"),
     mutant("buffer-bytes-elements", "a buffer's memory counts elements, not bytes", "man.py",
-           "return sum(array.nbytes for array in vars(buffer).values()", "return sum(array.size for array in vars(buffer).values()",
+           "return sum(array.nbytes for array in vars(buffer).values()", "return sum(array.size for array in "
+                                                                         "vars(buffer).values()",
            REPLAY),
     mutant("maze-max-moving-off-by-one", "max_moving=M refuses a joint action that moves M axes", "envs.py",
            "np.count_nonzero(action != 1) > self.max_moving", "np.count_nonzero(action != 1) >= self.max_moving", ENVS),
     mutant("maze-max-moving-ignored", "max_moving never refuses anything", "envs.py",
            "too_many = self.max_moving is not None and", "too_many = False and", ENVS),
-    mutant("maze-max-moving-counts-sub-actions", "max_moving counts sub-actions other than 0, not moving axes", "envs.py",
+    mutant("maze-max-moving-counts-sub-actions", "max_moving counts sub-actions other than 0, not moving axes",
+           "envs.py",
            "np.count_nonzero(action != 1)", "np.count_nonzero(action)", ENVS),
     mutant("stack-bumpier-sign", "a bumpier outline earns +0.3", "envs.py",
            "        b = -0.3", "        b = 0.3", STACK),
@@ -380,9 +404,11 @@ MUTANTS = [
            "y = float(reward) + self.gamma * (1 - float(terminated)) * self.q(next_state).max()",
            "y = float(reward) + 1.0 * (1 - float(terminated)) * self.q(next_state).max()", LEARNING),
     mutant("codes-dropped-for-random-sub-actions", "a sub-action drawn at random never enters the later levels' u^k",
-           "man.py", "    phi, a = q.encode(s), []\n    for k in range(len(q.nvec)):\n        if rng.random() < epsilon:\n",
+           "man.py", "    phi, a = q.encode(s), []\n    for k in range(len(q.nvec)):\n        if rng.random() < "
+                     "epsilon:\n",
            "    phi, a, greedy = q.encode(s), [], []\n    for k in range(len(q.nvec)):\n"
-           "        greedy.append(q.level(k, phi, greedy).argmax(dim=-1))\n        if rng.random() < epsilon:\n", REFERENCE,
+           "        greedy.append(q.level(k, phi, greedy).argmax(dim=-1))\n        if rng.random() < epsilon:\n",
+           REFERENCE,
            more=(("            a.append(q.level(k, phi, a).argmax(dim=-1))\n    return torch.cat(a)",
                   "            a.append(greedy[-1])\n    return torch.cat(a)"),)),
     mutant("reference-uses-the-engineering", "the reference block calls masked(), which only the engineering part has",
@@ -390,16 +416,20 @@ MUTANTS = [
            "            a.append(masked(q.level(k, phi, a), None).argmax(dim=-1))\n    return torch.cat(a)", REFERENCE),
     mutant("explores-without-codes", "the ε-greedy chain reads Q^k at a zero prefix", "man.py",
            "            a.append(q.level(k, phi, a).argmax(dim=-1))\n    return torch.cat(a)",
-           "            a.append(q.level(k, phi, [x * 0 for x in a]).argmax(dim=-1))\n    return torch.cat(a)", REFERENCE),
+           "            a.append(q.level(k, phi, [x * 0 for x in a]).argmax(dim=-1))\n    return torch.cat(a)",
+           REFERENCE),
     mutant("reference-loop-no-target-update", "reference_train never updates the target networks", "man.py",
-           "            update_target(q_target, q_online, t - learning_starts + 1, tau, target_update_every)", "            pass",
+           "            update_target(q_target, q_online, t - learning_starts + 1, tau, target_update_every)",
+           "            pass",
            REFERENCE),
     mutant("reference-loop-hard-update-ignored", "reference_train's target_update_every is never used", "man.py",
            "update_target(q_target, q_online, t - learning_starts + 1, tau, target_update_every)",
            "update_target(q_target, q_online, t - learning_starts + 1, tau, 0)", REFERENCE),
-    mutant("reference-loop-ignores-start", "reference_train sends the sub-actions counted from 0, whatever the space's start",
+    mutant("reference-loop-ignores-start", "reference_train sends the sub-actions counted from 0, whatever the space's "
+                                           "start",
            "man.py", "env.step(a + space.start)", "env.step(a)", REFERENCE),
-    mutant("reference-loop-accepts-any-space", "reference_train takes a Discrete action space, to fail at the first step",
+    mutant("reference-loop-accepts-any-space", "reference_train takes a Discrete action space, to fail at the first "
+                                               "step",
            "man.py", "    if not (isinstance(space, gym.spaces.MultiDiscrete) and space.nvec.ndim == 1\n",
            "    if not (space.shape is not None\n", REFERENCE),
     # a bug in the block's chain, targets or loss fails the training tests: man train runs the block
@@ -411,7 +441,8 @@ MUTANTS = [
            "return man_target(r, terminated, gamma, taken(q_target(s_next, A), A))",
            "return man_target(r, terminated, 0.0 * gamma, taken(q_target(s_next, A), A))",
            f"{LEARNING}::test_deep_man_needs_its_bootstrap_on_a_sparse_maze", within=True),
-    mutant("block-loss-fails-training", "the block's loss pulls Q away from its target: man train's runs fail", "man.py",
+    mutant("block-loss-fails-training", "the block's loss pulls Q away from its target: man train's runs fail",
+           "man.py",
            'return td_loss(q_taken, y, reduction="none").mean(dim=0).sum()',
            'return td_loss(q_taken, -y, reduction="none").mean(dim=0).sum()',
            f"{LEARNING}::test_deep_man_solves_a_small_2d_maze", within=True),
@@ -422,19 +453,22 @@ MUTANTS = [
     mutant("bins-off-by-one", "the K values are spaced by 1/K, not 1/(K - 1)", "envs.py",
            "steps = np.arange(self.bins) / (self.bins - 1)", "steps = np.arange(self.bins) / self.bins", LOCOMOTION),
     mutant("bins-ends-left-out", "the values are the K midpoints of K equal parts: neither end is one", "envs.py",
-           "steps = np.arange(self.bins) / (self.bins - 1)", "steps = (np.arange(self.bins) + 0.5) / self.bins", LOCOMOTION,
+           "steps = np.arange(self.bins) / (self.bins - 1)", "steps = (np.arange(self.bins) + 0.5) / self.bins",
+           LOCOMOTION,
            more=(("        values[:, -1] = high  # exactly high", "        # exactly high"),)),
     mutant("bins-dimension-order", "sub-action k sets the dimensions in reverse order", "envs.py",
            "return self.values[np.arange(len(index)), index].reshape(self.box.shape)",
            "return self.values[np.arange(len(index))[::-1], index].reshape(self.box.shape)", LOCOMOTION),
-    mutant("replay-actions-dropped", "an unpickled Replayed env is reset, its actions since not played again", "envs.py",
+    mutant("replay-actions-dropped", "an unpickled Replayed env is reset, its actions since not played again",
+           "envs.py",
            "            for action in state[\"actions\"]:\n                self.step(action)",
            "            pass", LOCOMOTION),
     mutant("replay-rng-dropped", "an unpickled Replayed env resets from a fresh RNG, not the saved one", "envs.py",
            "            self.env.unwrapped.np_random.bit_generator.state = rng", "            pass", LOCOMOTION),
     mutant("bullet-no-warm-reset", "a new locomotion env's first episode is its first reset ever", "envs.py",
            "        with no_banner():\n            self.reset()", "        pass", LOCOMOTION),
-    mutant("bullet-contact-threshold-kept", "a locomotion env keeps the contact threshold a stacking env set", "envs.py",
+    mutant("bullet-contact-threshold-kept", "a locomotion env keeps the contact threshold a stacking env set",
+           "envs.py",
            "        self.env.unwrapped._p.setPhysicsEngineParameter(contactBreakingThreshold=self.CONTACT_BREAKING)",
            "        pass", LOCOMOTION),
     mutant("eval-steps-ignored", "an evaluation stops after its episodes, whatever eval_steps asks", "man.py",
@@ -456,8 +490,10 @@ MUTANTS = [
            "and come again", "harness/display.py",
            '        self.metrics_file = open(self.folder.metrics, "w", newline="")',
            '        self.metrics_file = open(self.folder.metrics, "a" if rows[0] else "w", newline="")', RESUME,
-           more=(('        self.metrics.writerows([["step", "episode", "return", "length", "success", *names], *self.metric_rows])',
-                  '        if not rows[0]:\n            self.metrics.writerow(["step", "episode", "return", "length", "success", *names])'),)),
+           more=(('        self.metrics.writerows([["step", "episode", "return", "length", "success", *names], '
+                  '*self.metric_rows])',
+                  '        if not rows[0]:\n            self.metrics.writerow(["step", "episode", "return", "length", '
+                  '"success", *names])'),)),
     mutant("tensorboard-replayed-steps-kept", "a resumed run's TensorBoard keeps the events of the steps after its "
            "checkpoint, which it logs again", "harness/display.py",
            "purge_step=step + 1 if step else None)", "purge_step=None)", TENSORBOARD),
@@ -484,7 +520,8 @@ MUTANTS = [
     mutant("resume-threads-ignored", "--threads beside --resume is taken and then ignored: the run goes on at "
            "its old thread count", "harness/train.py",
            '    threads = params["threads"] if "threads" in given else record["threads"]',
-           '    threads = record["threads"]', f"{RESUME}::test_resume_lengthens_a_finished_run_and_refuses_other_options"),
+           '    threads = record["threads"]',
+           f"{RESUME}::test_resume_lengthens_a_finished_run_and_refuses_other_options"),
     mutant("table-record-over-runs", "bench/locomotion_table.py draws a group from its kept record though a folder "
            "holds its runs", "bench/locomotion_table.py", "        if key not in ours:\n", "        if True:\n",
            f"{LOCOMOTION}::test_compare_and_plot_take_discretised_runs"),
@@ -495,6 +532,31 @@ MUTANTS = [
            "harness/jobs.py", "    changed = changed_setting(record, job)\n    if changed is not None:",
            "    changed = changed_setting(record, job)\n    if False:",
            "tests/test_cli.py::test_compare_reuses_finished_runs_and_plot_redraws"),
+    mutant("compare-checks-typed-settings-only", "man compare reuses a finished run whose settings differ in an option "
+           "not typed this time", "harness/jobs.py", "    for name, value in run_settings_of(job).items():",
+           "    for name, value in ((n, v) for n, v in run_settings_of(job).items() if n in job.typed):",
+           "tests/test_cli.py::test_compare_reuses_finished_runs_and_plot_redraws"),
+    mutant("unwritable-out-accepted", "an --out that cannot be written is found out by the run's first file, a "
+                                      "traceback",
+           "harness/runfolder.py", "            probe.touch()\n            probe.unlink()\n", "            pass\n",
+           "tests/test_cli.py::test_an_out_folder_that_cannot_be_written_is_one_line_and_exit_2"),
+    mutant("plot-into-the-run-folder", "man plot RUN_DIR draws among the run's own files", "cli.py",
+           "out or (common.plots if common.config.is_file() else common.path)", "out or common.path",
+           "tests/test_cli.py::test_plot_of_one_run_draws_into_its_plot_folder_which_force_clears"),
+    mutant("force-keeps-the-plots", "--force leaves what man plot drew of the old run beside the new one",
+           "harness/runfolder.py", "        shutil.rmtree(self.plots, ignore_errors=True)\n", "",
+           "tests/test_cli.py::test_plot_of_one_run_draws_into_its_plot_folder_which_force_clears"),
+    mutant("narrow-help-never", "--help at 80 columns keeps Typer's three columns: a help 17 characters wide",
+           "harness/display.py", "        if console.width >= NARROW_HELP:", "        if True:",
+           "tests/test_cli.py::test_help_at_80_columns_gives_every_option_a_readable_help_and_cuts_no_word"),
+    mutant("compare-table-names-narrowed", "the comparison table at 80 columns narrows env and agent to nothing",
+           "harness/figures.py",
+           "        table.add_column(column, min_width=min(24, max(len(word) for value in values for word in "
+           "value.split())))", "        table.add_column(column)",
+           "tests/test_cli.py::test_plot_tables_keep_their_numbers_whole_at_80_columns_and_one_point_curves_show"),
+    mutant("burn-in-warning-never", "--steps within the burn-in trains nothing, silently", "harness/train.py",
+           "        if config.steps <= config.learning_starts:", "        if False:",
+           "tests/test_cli.py::test_steps_within_the_burn_in_are_warned_of"),
     mutant("progress-line-never-printed", "where stdout is not a terminal, no progress line comes until the end",
            "harness/display.py", "        if self.log_every is None or now - self.last_line[0] < self.log_every:",
            "        if True:", "tests/test_resume.py::test_plain_progress_lines_where_stdout_is_not_a_terminal"),
@@ -520,7 +582,8 @@ MUTANTS = [
            "harness/cluster.py", "    job = as_resumed(job)\n    folder = RunFolder(job.run_dir)",
            "    folder = RunFolder(job.run_dir)", "tests/test_ray.py"),
     mutant("gpu-check-copy-direction", "gpu_check reads copy_(dst, src) as a copy from dst", "bench/gpu_check.py",
-           "source = args[1] if func is torch.ops.aten.copy_.default else args[0]", "source = args[0]", "tests/test_bench.py"),
+           "source = args[1] if func is torch.ops.aten.copy_.default else args[0]", "source = args[0]",
+           "tests/test_bench.py"),
 ]
 
 
@@ -596,7 +659,8 @@ def check(m: Mutant, files, snapshot: Path, timeout) -> Outcome:
             result, by = pytest_run(root, [*args, "--ignore=tests/test_mutate.py"], timeout)
             if result != "passed":
                 return Outcome(m, "caught" if result == "failed" else "DEFECT", by, time.time() - start)
-        missed = f"the tests that must catch it pass: {' '.join(m.hint)}" if m.within else "the whole default test run passes"
+        missed = (f"the tests that must catch it pass: {' '.join(m.hint)}" if m.within
+                  else "the whole default test run passes")
         return Outcome(m, "MISSED", missed, time.time() - start)
 
 

@@ -10,7 +10,8 @@ wide as the paths in them.)
 
 Covers train (maze, stacking with masks, Atari, a discretised locomotion env), a resumed run,
 eval, compare (local, and on Ray with --ray), plot, report and tabular, and the --help of every
-command (written to OUT/help/, to diff as text). Each file is printed with the SHA-256 of its content; the measured times (wall_s,
+command (written to OUT/help/, to diff as text). Each file is printed with the SHA-256 of its
+content; the measured times (wall_s,
 steps_per_s, the wall-time columns of summary.csv and the table's wall seconds) are left out of
 the digest, and so are the run folder's absolute paths. The weights files are digested by their
 tensors. This file is not collected by pytest.
@@ -47,7 +48,8 @@ def commands(out: Path, ray: bool) -> list[list[str]]:
         ["train", "maze", "--dims", "3", *SHORT, "--out", str(out / "maze")],
         ["train", "maze", "--dims", "3", *SHORT, "--steps", "250", "--out", str(out / "resumed")],
         ["train", "--resume", str(out / "resumed"), "--steps", "400"],
-        ["train", "maze", "--agent", "dqn", "--reward", "sparse", "--max-moving", "1", *SHORT, "--out", str(out / "dqn")],
+        ["train", "maze", "--agent", "dqn", "--reward", "sparse", "--max-moving", "1", *SHORT, "--out",
+         str(out / "dqn")],
         ["train", "stack", "--agent", "ddqn", *SHORT, "--out", str(out / "stack")],
         ["train", "atari", "--game", "Boxing", "--steps", "300", "--learning-starts", "100", "--eval-every", "300",
          "--eval-episodes", "1", "--hidden", "16", "--quiet", "--shared-torso", "--buffer-size", "1000",
@@ -105,7 +107,8 @@ def digest_file(path: Path, out: Path) -> str:
         for key in ("machine", "versions", "resumed_on"):  # where and with what it ran, not what
             value.pop(key, None)
         text = json.dumps(value, sort_keys=True).encode()
-    elif path.name in ("summary.csv", "report.csv") or path.suffix == ".csv" and path.parent.name in ("compare", "plot", "ray"):
+    elif path.name in ("summary.csv",
+                       "report.csv") or path.suffix == ".csv" and path.parent.name in ("compare", "plot", "ray"):
         rows = list(csv.reader(io.StringIO(text.decode())))
         header = rows[0] if rows else []
         keep = [i for i, name in enumerate(header) if not name.startswith("wall_s")]

@@ -1,9 +1,9 @@
 """Atari (Section V-C): the action map, the preprocessing, life loss, scores, pickling, frame replay."""
 
 import copy
+import csv
 import dataclasses
 import importlib.util
-import csv
 import io
 import json
 import pickle
@@ -15,12 +15,12 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from test_replay import check_buffer  # tests/ is on the path
 
 import envs
 import man
 from envs import make_atari, normalized_score
 from man import FrameReplayBuffer
-from test_replay import check_buffer  # tests/ is on the path
 
 # each test that plays a game skips alone where ale-py or opencv is missing; the score tests need neither
 needs_ale = pytest.mark.skipif(
@@ -176,7 +176,8 @@ def test_training_env_plays_the_same_game_as_the_evaluation_env():
     assert max(raw) > 1  # Frostbite scores 10 a floe: the clipping shows
     score = train[-1]["info"]["episode_metrics"]["score"]
     assert isinstance(score, float) and score == sum(raw) > 0
-    assert evaluation[-1]["info"]["episode_metrics"] == {"score": score, "normalized_score": normalized_score(LIVES_GAME, score)}
+    assert evaluation[-1]["info"]["episode_metrics"] == {"score": score,
+                                                         "normalized_score": normalized_score(LIVES_GAME, score)}
     assert train_env.metadata["episode_metrics"] == ("score", "normalized_score")  # the columns man train logs
 
 
@@ -332,7 +333,9 @@ def test_a_short_atari_run_through_the_cli_and_its_table_i_row(tmp_path):
     assert result.exit_code == 0, result.output
     assert list(csv.reader(csv_out.open()))[0][4:6] == ["ours MAN lr 0.001", "ours MAN lr 6.25e-05"]
     maze = tmp_path / "maze"
-    assert runner.invoke(cli.app, ["train", "maze", "--steps", "50", "--eval-episodes", "1", "--out", str(maze), "--quiet"]).exit_code == 0
+    assert runner.invoke(cli.app,
+                         ["train", "maze", "--steps", "50", "--eval-episodes", "1", "--out", str(maze),
+                          "--quiet"]).exit_code == 0
     result = runner.invoke(cli.app, ["report", str(maze)])
     assert result.exit_code == 2 and "not a run of one of Table I's games" in result.output
 

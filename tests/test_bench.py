@@ -10,7 +10,8 @@ import torch
 
 import man
 
-spec = importlib.util.spec_from_file_location("bench_speed", Path(__file__).resolve().parent.parent / "bench" / "speed.py")
+spec = importlib.util.spec_from_file_location("bench_speed",
+                                              Path(__file__).resolve().parent.parent / "bench" / "speed.py")
 speed = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(speed)
 
@@ -25,7 +26,8 @@ def test_update_flops_by_hand():
     assert speed.update_flops(agent, 32) == 4 * 2 * 32 * (2 * 4 + 4 * 9)
 
 
-gpu_spec = importlib.util.spec_from_file_location("gpu_check", Path(__file__).resolve().parent.parent / "bench" / "gpu_check.py")
+gpu_spec = importlib.util.spec_from_file_location("gpu_check",
+                                                  Path(__file__).resolve().parent.parent / "bench" / "gpu_check.py")
 gpu_check = importlib.util.module_from_spec(gpu_spec)
 gpu_spec.loader.exec_module(gpu_check)
 
@@ -46,7 +48,8 @@ def test_the_device_audit_sorts_host_ops_from_copies_to_the_device():
         torch.arange(4) * 3  # on the host: arange and mul
         torch.scalar_tensor(2.0)  # a number wrapped for a device op: not counted
     assert audit.to_device == 2 and audit.to_host == 0
-    assert audit.host_ops == {"aten.ones.default": 1, "aten.zeros.default": 1, "aten.arange.default": 1, "aten.mul.Tensor": 1}
+    assert audit.host_ops == {"aten.ones.default": 1, "aten.zeros.default": 1, "aten.arange.default": 1,
+                              "aten.mul.Tensor": 1}
 
 
 def test_the_gpu_check_runs_on_the_cpu_and_without_a_gpu_exits_2(capsys):

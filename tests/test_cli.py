@@ -42,7 +42,9 @@ def run_dir(tmp_path_factory):
 def test_train_writes_every_file_of_the_run_folder(run_dir):
     assert sorted(p.name for p in run_dir.iterdir()) == sorted(harness.runfolder.RUN_FILES)
     config = json.loads((run_dir / "config.json").read_text())
-    assert config["env_id"] == "man/Maze-v0" and config["env_kwargs"] == {"dims": 3, "size": 20, "max_steps": 40, "obs": "relative", "reward": "distance", "max_moving": None}
+    assert config["env_id"] == "man/Maze-v0"
+    assert config["env_kwargs"] == {"dims": 3, "size": 20, "max_steps": 40, "obs": "relative", "reward": "distance",
+                                    "max_moving": None}
     assert config["hidden"] == [16] and config["steps"] == 300 and config["gamma"] == 0.5
     assert set(config["versions"]) == {"python", "torch", "numpy", "gymnasium", "man"}
     assert config["versions"]["numpy"] == np.__version__ and config["machine"]["device"] == "cpu"
@@ -65,7 +67,9 @@ def test_train_writes_every_file_of_the_run_folder(run_dir):
 def test_train_computes_denormal_floats_as_zero(tmp_path):
     if not torch.set_flush_denormal(False):
         pytest.skip("torch cannot flush denormals on this CPU")
-    tiny = lambda: (torch.tensor([1e-30]) * 1e-10).item()  # 1e-40: below float32's normal range
+    def tiny():  # 1e-40: below float32's normal range
+        return (torch.tensor([1e-30]) * 1e-10).item()
+
     assert tiny() > 0  # this process kept denormals (conftest)
     assert man_("train", "maze", "--dims", 2, "--out", tmp_path / "run", *SHORT).exit_code == 0
     assert tiny() == 0.0  # flushed: Adam's denormal moments cost x86 CPUs many times more
@@ -148,7 +152,8 @@ def test_every_config_field_reaches_the_run_from_its_defaults(name, tmp_path):
     args, preset = PRESETS[name]
     if name == "stack":
         pytest.importorskip("pybullet")
-    result = man_("train", *args, "--steps", 20, "--eval-episodes", 1, "--eps-end", 0.07, "--out", tmp_path / "r", "--quiet")
+    result = man_("train", *args, "--steps", 20, "--eval-episodes", 1, "--eps-end", 0.07, "--out", tmp_path / "r",
+                  "--quiet")
     assert result.exit_code == 0, result.output
     config = json.loads((tmp_path / "r" / "config.json").read_text())
     given = {"steps": 20, "eval_episodes": 1, "eps_end": 0.07,
@@ -201,7 +206,8 @@ def test_portable_kernels_restart_the_command_on_them_and_a_resume_keeps_them(tm
                    env=plain, check=True, capture_output=True)
     subprocess.run([str(script), "train", "--resume", str(tmp_path / "a"), "--steps", "400"], env=plain, check=True,
                    capture_output=True)
-    subprocess.run([str(script), *short, "--out", str(tmp_path / "b")], env={**plain, **harness.machine.PORTABLE_KERNELS},
+    subprocess.run([str(script), *short, "--out", str(tmp_path / "b")],
+                   env={**plain, **harness.machine.PORTABLE_KERNELS},
                    check=True, capture_output=True)
     config = json.loads((tmp_path / "a" / "config.json").read_text())
     assert config["portable_kernels"] and config["machine"]["cpu_capability"] == "DEFAULT"
@@ -214,7 +220,8 @@ def test_portable_kernels_restart_the_command_on_them_and_a_resume_keeps_them(tm
 def test_the_readme_python_example_is_man_train_maze(tmp_path):
     """README, *Python API*: man.train with Config.maze() on MazeEnv(obs="relative") is the run of
     'man train maze', here on a short budget: the same final evaluation."""
-    result = man_("train", "maze", "--dims", 3, "--steps", 1_500, "--eval-episodes", 10, "--out", tmp_path / "r", "--quiet")
+    result = man_("train", "maze", "--dims", 3, "--steps", 1_500, "--eval-episodes", 10, "--out", tmp_path / "r",
+                  "--quiet")
     assert result.exit_code == 0, result.output
     summary = json.loads((tmp_path / "r" / "summary.json").read_text())
     config = man.Config.maze(steps=1_500, eval_episodes=10)
@@ -289,10 +296,12 @@ def test_a_flat_head_too_large_is_refused_saying_how_large(tmp_path):
 
 
 def test_maze_observation_and_reward_options_reach_the_env(tmp_path):
-    result = man_("train", "maze", "--obs", "paper", "--reward", "sparse", "--explore", "joint", "--out", tmp_path / "r", *SHORT)
+    result = man_("train", "maze", "--obs", "paper", "--reward", "sparse", "--explore", "joint", "--out",
+                  tmp_path / "r", *SHORT)
     assert result.exit_code == 0, result.output
     config = json.loads((tmp_path / "r" / "config.json").read_text())
-    assert (config["env_kwargs"]["obs"], config["env_kwargs"]["reward"], config["explore"]) == ("paper", "sparse", "joint")
+    assert (config["env_kwargs"]["obs"], config["env_kwargs"]["reward"],
+            config["explore"]) == ("paper", "sparse", "joint")
     assert config["gamma"] == 0.99  # the maze's γ 0.5 is for its shaped reward only
     with open(tmp_path / "r" / "metrics.csv") as f:  # sparse: every return is 100, -10 or 0
         assert {float(row["return"]) for row in csv.DictReader(f)} <= {100.0, -10.0, 0.0}
@@ -317,7 +326,53 @@ def test_an_out_folder_that_cannot_be_made_is_one_line_and_exit_2():
     assert result.exit_code == 2 and "cannot make the run folder" in result.stderr, result.output
 
 
-@pytest.mark.parametrize("problem", ["missing folder", "no model", "corrupt model", "empty config", "config without env_id"])
+@pytest.fixture
+def unwritable(tmp_path):
+    """An existing, empty folder that no one can write in, root included (ext4's immutable flag:
+    a permission mode does not stop root, which these tests may run as)."""
+    folder = tmp_path / "locked"
+    folder.mkdir()
+    if subprocess.run(["chattr", "+i", str(folder)], capture_output=True).returncode != 0:
+        pytest.skip("chattr +i is not available here")
+    try:
+        (folder / "probe").touch()
+    except OSError:
+        yield folder
+    else:
+        (folder / "probe").unlink()
+        pytest.skip("chattr +i does not stop writes here")
+    finally:
+        subprocess.run(["chattr", "-i", str(folder)], capture_output=True)
+
+
+def test_an_out_folder_that_cannot_be_written_is_one_line_and_exit_2(unwritable):
+    result = man_("train", "maze", "--out", unwritable, "--steps", 10, "--quiet")
+    assert result.exit_code == 2 and "cannot write in this folder" in result.stderr, result.output
+    assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.output
+
+
+def test_steps_within_the_burn_in_are_warned_of(tmp_path):
+    result = man_("train", "maze", "--out", tmp_path / "run", "--steps", 100, "--learning-starts", 100,
+                  "--eval-episodes", 2,
+                  "--hidden", 8, "--quiet")
+    assert result.exit_code == 0
+    assert "warning: --steps 100 ends within the burn-in (--learning-starts 100)" in result.stderr
+    quiet = man_("train", "maze", "--out", tmp_path / "other", *SHORT)
+    assert quiet.exit_code == 0 and "warning" not in quiet.stderr
+
+
+def test_plot_of_one_run_draws_into_its_plot_folder_which_force_clears(tmp_path):
+    out = tmp_path / "run"
+    assert man_("train", "maze", "--out", out, *SHORT).exit_code == 0
+    result = man_("plot", out)
+    assert result.exit_code == 0, result.output
+    assert (out / "plot" / "return.png").is_file() and not (out / "return.png").exists()
+    assert man_("train", "maze", "--out", out, "--force", *SHORT).exit_code == 0
+    assert not (out / "plot").exists()
+
+
+@pytest.mark.parametrize("problem", ["missing folder", "no model", "corrupt model", "empty config", "config without "
+                                                                                                    "env_id"])
 def test_bad_eval_input_is_one_line_and_exit_2(problem, run_dir, tmp_path):
     target = tmp_path / "copy"
     if problem != "missing folder":
@@ -327,7 +382,8 @@ def test_bad_eval_input_is_one_line_and_exit_2(problem, run_dir, tmp_path):
         (target / "model.pt").write_bytes((run_dir / "model.pt").read_bytes()[:100])
     if problem in ("empty config", "config without env_id"):
         (target / "model.pt").write_bytes((run_dir / "model.pt").read_bytes())
-        record = {} if problem == "empty config" else {k: v for k, v in json.loads((run_dir / "config.json").read_text()).items() if k != "env_id"}
+        recorded = json.loads((run_dir / "config.json").read_text())
+        record = {} if problem == "empty config" else {k: v for k, v in recorded.items() if k != "env_id"}
         (target / "config.json").write_text(json.dumps(record))
     result = man_("eval", target)
     assert result.exit_code == 2, result.output
@@ -406,7 +462,8 @@ def test_compare_runs_every_pairing_as_a_run_folder(comparison):
     names = [f"maze-{d}d-{a}-s{s}" for d in (2, 3) for a in ("man", "branch") for s in (0, 1)]
     for name in names:
         config = json.loads((out / name / "config.json").read_text())
-        assert (config["env_kwargs"]["dims"], config["agent"], config["seed"]) == (int(name[5]), name.split("-")[2], int(name[-1]))
+        assert (config["env_kwargs"]["dims"], config["agent"],
+                config["seed"]) == (int(name[5]), name.split("-")[2], int(name[-1]))
         assert config["steps"] == 300 and config["hidden"] == [16]
         assert (out / name / "summary.json").is_file()
     assert {"return.png", "success.png", "summary.csv"} <= {p.name for p in out.iterdir()}
@@ -439,11 +496,19 @@ def test_compare_reuses_finished_runs_and_plot_redraws(comparison):
     redraw = man_("plot", out)
     assert redraw.exit_code == 0, redraw.output
     assert (out / "return.png").is_file()
-    other = man_("compare", "maze", "--dims", "2", "--agents", "man", "--seeds", 1, "--out", out, *TINY[2:], "--steps", 400)
+    other = man_("compare", "maze", "--dims", "2", "--agents", "man", "--seeds", 1, "--out", out, *TINY[2:], "--steps",
+                 400)
     assert other.exit_code == 2 and "steps = 300, not 400" in other.output
+    # an option typed before and left out now is a setting changed too: every setting counts, not the typed ones
+    default_steps = man_("compare", "maze", "--dims", "2", "--agents", "man", "--seeds", 1, "--out", out, *TINY[2:])
+    assert default_steps.exit_code == 2 and "steps = 300, not 60000" in default_steps.output
+    no_episodes = man_("compare", "maze", "--dims", "2", "--agents", "man", "--seeds", 1, "--out", out, *TINY[:6],
+                       *TINY[8:])
+    assert no_episodes.exit_code == 2 and "eval_episodes = 3, not 100" in no_episodes.output
 
 
-def test_plot_tables_keep_their_numbers_whole_at_80_columns_and_one_point_curves_show(comparison, tmp_path, monkeypatch):
+def test_plot_tables_keep_their_numbers_whole_at_80_columns_and_one_point_curves_show(comparison, tmp_path,
+                                                                                      monkeypatch):
     """A number cut across two lines of its cell ('130.38 ±' then '0.00') reads as two; a curve
     of one evaluation (--steps below --eval-every) is a dot, not an empty panel."""
     import matplotlib.figure
@@ -454,13 +519,18 @@ def test_plot_tables_keep_their_numbers_whole_at_80_columns_and_one_point_curves
     save = matplotlib.figure.Figure.savefig
 
     def keep(fig, path, **kwargs):
-        lines[Path(path).name] = [(len(line.get_xdata()), line.get_marker()) for axis in fig.axes for line in axis.lines]
+        lines[Path(path).name] = [(len(line.get_xdata()),
+                                   line.get_marker()) for axis in fig.axes for line in axis.lines]
         return save(fig, path, **kwargs)
 
     monkeypatch.setattr(matplotlib.figure.Figure, "savefig", keep)
     result = man_("plot", out, "--out", tmp_path)
     assert result.exit_code == 0 and "±" in result.output
     assert not re.search(r"±\s*│", result.output), result.output  # '±' last in its line of the cell
+    rows = [line for line in result.output.splitlines() if line.startswith("│")]
+    # each row tells its env and agent: at 80 columns rich had narrowed those columns to nothing
+    assert [(row.split("│")[1].strip(), row.split("│")[2].strip()) for row in rows] == [
+        (f"maze {d}-D", agent) for d in (2, 3) for agent in ("MAN", "BRANCH")], result.output
     assert all(points > 1 for points, _ in lines["return.png"])
     one = man_("compare", "maze", "--dims", "2", "--agents", "man", "--seeds", 1, "--out", tmp_path / "one",
                "--eval-every", "500", *TINY[:4], *TINY[6:])
@@ -496,7 +566,8 @@ def test_compare_refuses_runs_whose_replay_memory_does_not_fit(tmp_path, monkeyp
     result = man_(*args, "--jobs", 2)
     assert result.exit_code == 2 and not (tmp_path / "c").exists()
     message = " ".join(result.output.split())
-    assert "2 runs at once would need up to 4.1 GB (72 MB of replay memory the largest run, and 2.0 GB a run beside it)" in message
+    assert ("2 runs at once would need up to 4.1 GB (72 MB of replay memory the largest run, and 2.0 GB a run "
+            "beside it)") in message
     assert "more than the 4.1 GB of this machine: --jobs 1 fits" in message  # 2 x 2.072 GB > 4.1 GB
     monkeypatch.setattr(man, "memory_bytes", lambda device="cpu": 2_050_000_000)
     assert "one run alone does not fit" in man_(*args, "--out", tmp_path / "c").output
@@ -504,7 +575,8 @@ def test_compare_refuses_runs_whose_replay_memory_does_not_fit(tmp_path, monkeyp
 
 def test_compare_sweep_runs_every_combination(tmp_path):
     out = tmp_path / "c"
-    result = man_("compare", "maze", "--agents", "man", "--seeds", 1, "--sweep", "gamma=0,0.5", "--sweep", "obs=paper,relative",
+    result = man_("compare", "maze", "--agents", "man", "--seeds", 1, "--sweep", "gamma=0,0.5", "--sweep",
+                  "obs=paper,relative",
                   "--out", out, "--steps", 50, "--eval-episodes", 1, "--learning-starts", 10, "--hidden", 8)
     assert result.exit_code == 0, result.output
     for gamma in ("0", "0.5"):
@@ -535,6 +607,23 @@ def test_help_shows_flags_as_flags_the_arguments_and_examples():
     assert "man train maze --dims 4 --max-moving 2" in text  # the examples
     for command, usage in (("eval", "RUN_DIR"), ("report", "RUN_DIR..."), ("compare", "ENV"), ("plot", "RUN_DIR...")):
         assert f"Usage: man {command} [OPTIONS] {usage}" in help_of(command)
+
+
+def test_help_at_80_columns_gives_every_option_a_readable_help_and_cuts_no_word():
+    """80 columns, the width wherever --help is piped: each option's help under its names, at
+    nearly the full width (Typer's three columns left it 17 and cut words with '…'); wider, the
+    three columns."""
+    narrow = runner.invoke(cli.app, ["train", "--help"], prog_name="man", env={"COLUMNS": "80"}).output
+    assert "…" not in narrow
+    lines = narrow.splitlines()
+    at = next(i for i, line in enumerate(lines) if "--target-update-every" in line)
+    assert lines[at + 1].strip("│ ").startswith("If > 0: a hard target copy every that many updates")
+    assert max(len(line.strip("│ ")) for line in lines) >= 70  # the help runs across the panel
+    for name in ("--agent", "--steps", "--keep-checkpoint / --drop-checkpoint", "--tensorboard"):
+        assert any(line.strip("│ ").startswith(name) for line in lines), name
+    wide = runner.invoke(cli.app, ["train", "--help"], prog_name="man", env={"COLUMNS": "160"}).output
+    row = next(line for line in wide.splitlines() if "--target-update-every" in line)
+    assert "If > 0" in row  # names, type and help on one line
 
 
 def test_version():

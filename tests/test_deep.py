@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from test_training import constant_q  # tests/ is on the path
 from torch import nn
 
 import man
-from test_training import constant_q  # tests/ is on the path
 
 
 def batches(obs_dim, nvec, count, batch_size=16, seed=0):
@@ -34,7 +34,8 @@ def test_man_with_one_sub_action_is_double_dqn(loss):
     mans, ddqn, dqn = (man.Agent(5, (7,), man.Config(agent=kind, hidden=(16, 16), lr=1e-2, loss=loss, seed=3))
                        for kind in ("man", "ddqn", "dqn"))
     for batch in batches(5, (7,), 20):
-        loss_man, loss_ddqn, loss_dqn = mans.update(batch), ddqn.update(batch), dqn.update(batch)
+        loss_man, loss_ddqn = mans.update(batch), ddqn.update(batch)
+        dqn.update(batch)
         assert loss_man == pytest.approx(loss_ddqn, rel=1e-6)
     for p_man, p_ddqn in zip(params(mans), params(ddqn)):
         torch.testing.assert_close(p_man, p_ddqn)
@@ -66,7 +67,8 @@ def reference_of(net: man.QNetworks) -> man.ReferenceQNetworks:
     shared = isinstance(net.torso, man.MLPTorso)
     hidden = tuple(weight.shape[2] for weight in net.weights[:-1])
     obs_dim = net.torso.linear.in_features if shared else net.features
-    reference = man.ReferenceQNetworks(obs_dim, net.nvec, (net.features, *hidden) if shared else hidden, shared_torso=shared)
+    reference = man.ReferenceQNetworks(obs_dim, net.nvec, (net.features, *hidden) if shared else hidden,
+                                       shared_torso=shared)
     with torch.no_grad():
         if shared:
             reference.torso[0].weight.copy_(net.torso.linear.weight)
@@ -84,7 +86,8 @@ def stacked_like(net: man.QNetworks, reference: man.ReferenceQNetworks, grad=Fal
     """The reference networks' weights (or their gradients) laid out as ``net.parameters()``:
     the shared torso's, then each layer's stacked weights and biases, zero in the padding."""
     value = (lambda p: p.grad) if grad else (lambda p: p.detach())
-    torso = [value(reference.torso[0].weight), value(reference.torso[0].bias)] if isinstance(net.torso, man.MLPTorso) else []
+    torso = [value(reference.torso[0].weight),
+             value(reference.torso[0].bias)] if isinstance(net.torso, man.MLPTorso) else []
     weights, biases = [torch.zeros_like(w) for w in net.weights], [torch.zeros_like(b) for b in net.biases]
     for k, head in enumerate(reference.heads):
         for layer, linear in enumerate(m for m in head if isinstance(m, nn.Linear)):
@@ -121,6 +124,22 @@ def test_stacked_networks_equal_the_reference_networks():
             assert (grad[w_in:] == 0).all() and (grad[:, w_out:] == 0).all()  # padding stays zero
 
 
+def test_one_encoding_serves_any_prefix_in_any_order():
+    """level(k, phi, a) is Q^{k+1} at the enriched state of a's first k sub-actions whatever the
+    calls before it on the same phi: a chain's codes, kept between its levels, are not another's."""
+    torch.manual_seed(0)
+    net = man.QNetworks(obs_dim=4, nvec=(3, 5, 2), hidden=(8,))
+    s = torch.randn(6, 4)
+    a, b = torch.randint(3, (6,)), torch.randint(3, (6,))
+    b[b == a] = (a[b == a] + 1) % 3  # b differs from a in every row
+    c = torch.randint(5, (6,))
+    phi = net.encode(s)
+    calls = [(1, [a]), (1, [b]), (2, [a, c]), (2, [b, c]), (0, []), (2, [a, c])]
+    for k, prefix in calls:
+        torch.testing.assert_close(net.level(k, phi, prefix), net.level(k, net.encode(s), prefix))
+    assert not torch.equal(net.level(1, phi, [a]), net.level(1, phi, [b]))  # the test can fail
+
+
 def test_the_stacked_enriched_state_is_enrich_of_each_level_padded():
     net = man.QNetworks(obs_dim=3, nvec=(3, 2, 4), hidden=(4,))
     s, a = torch.randn(6, 3), torch.stack([torch.randint(K, (6,)) for K in (3, 2, 4)], dim=-1)
@@ -144,8 +163,10 @@ def test_the_agent_chooses_and_targets_as_the_reference_code():
     s, a, r, s_next, d = (torch.as_tensor(x) for x in batch[:5])
     assert torch.equal(man.greedy_chain(agent.q_online, s_next), man.greedy_chain(online, s_next))
     for i in range(4):  # acting takes the same chain
-        assert agent.act(batch.s_next[i], explore=False).tolist() == man.greedy_chain(online, s_next[i:i + 1])[0].tolist()
-    torch.testing.assert_close(agent.targets(s, a, r, s_next, d), man.reference_man_target(online, target, r, s_next, d, gamma))
+        assert agent.act(batch.s_next[i],
+                         explore=False).tolist() == man.greedy_chain(online, s_next[i:i + 1])[0].tolist()
+    torch.testing.assert_close(agent.targets(s, a, r, s_next, d),
+                               man.reference_man_target(online, target, r, s_next, d, gamma))
 
 
 def test_enriched_state_is_one_hot_of_the_earlier_sub_actions():
@@ -274,8 +295,9 @@ def test_target_maxes_only_over_valid_next_actions(kind):
 
 
 def test_epsilon_evaluation_is_repeatable_and_differs_from_greedy():
-    import envs  # noqa: F401
     import gymnasium as gym
+
+    import envs  # noqa: F401
 
     env = gym.make("man/Maze-v0", dims=2)
     agent = man.Agent(4, (3, 3), man.Config(hidden=(8,), seed=0))
@@ -293,7 +315,9 @@ def test_branch_heads_see_the_state_only():
         q = agent.q_online(s, torch.zeros(32, 3, dtype=torch.long))
         other = agent.q_online(s, torch.tensor([[2, 3, 1]]).expand(32, 3))
     torch.testing.assert_close(q, other)
-    assert man.greedy_chain(agent.q_online, s).tolist() == [[int(q[k, i, :K].argmax()) for k, K in enumerate((3, 4, 2))] for i in range(32)]
+    assert man.greedy_chain(agent.q_online,
+                            s).tolist() == [[int(q[k, i, :K].argmax()) for k,
+                                             K in enumerate((3, 4, 2))] for i in range(32)]
     assert agent.act(s[0].numpy(), explore=False).tolist() == man.greedy_chain(agent.q_online, s[:1])[0].tolist()
     (batch,) = batches(3, (3, 4, 2), 1)
     s, a, r, s_next, d = (torch.as_tensor(x) for x in batch[:5])
@@ -384,41 +408,69 @@ def test_targets_by_hand(kind, target, masked):
     s, a, r, s_next, d = (torch.as_tensor(x) for x in batch[:5])
     mask = random_mask(rng, 64, NVEC) if masked else None
     mask_next = random_mask(rng, 64, NVEC) if masked else None
-    full = torch.ones(64, sum(NVEC), dtype=torch.bool)
-    valid_now = torch.split(mask if masked else full, NVEC, dim=1)  # n x (B, K^k)
-    valid_next = torch.split(mask_next if masked else full, NVEC, dim=1)
+    expected, a_head = hand_targets(agent, kind, target, s, a, r, s_next, d, mask, mask_next)
+    torch.testing.assert_close(agent.targets(s, a_head, r, s_next, d, mask, mask_next), expected)
+
+
+@pytest.mark.parametrize("kind,target", [("man", "paper"), ("man", "code"), ("man", "chain"), ("dqn", "paper"),
+                                         ("ddqn", "paper"), ("branch", "paper")])
+def test_an_update_takes_its_loss_under_the_masks_of_s_and_s_next(kind, target):
+    """The loss that update() steps on is Huber's between Q^k(u^k_t, a^k_t) and the targets by hand
+    under the batch's masks: the masks reach the loss of training, not only targets()."""
+    rng = np.random.default_rng(2)
+    agent = perturbed_agent(kind, target, NVEC)
+    (batch,) = batches(3, NVEC, 1, batch_size=64)
+    mask, mask_next = random_mask(rng, 64, NVEC), random_mask(rng, 64, NVEC)
+    s, a, r, s_next, d = (torch.as_tensor(x) for x in batch[:5])
+    for k, offset in enumerate(np.cumsum([0, *NVEC[:-1]])):  # the actions taken were valid where they were taken
+        mask[torch.arange(64), offset + a[:, k]] = True
+    y, a_head = hand_targets(agent, kind, target, s, a, r, s_next, d, mask, mask_next)
+    with torch.no_grad():
+        levels = [0] if kind in ("dqn", "ddqn") else range(len(NVEC))
+        q_taken = torch.stack([hand_q(agent.q_online, k, s, a_head[:, :k]).gather(-1, a_head[:, k, None])[:, 0]
+                               for k in levels], dim=1)
+    expected = F.smooth_l1_loss(q_taken, y, reduction="none").mean(dim=0).sum().item()
+    loss = agent.update(batch._replace(mask=mask.numpy(), mask_next=mask_next.numpy()))
+    assert loss == pytest.approx(expected, rel=1e-5)
+    unmasked = perturbed_agent(kind, target, NVEC).update(batch)
+    assert unmasked != pytest.approx(expected, rel=1e-3)  # the test can fail: the masks change the loss
+
+
+def hand_targets(agent, kind, target, s, a, r, s_next, d, mask, mask_next):
+    """The targets of every agent by their definitions (test_targets_by_hand), and the actions of
+    its head (flat for DQN and DDQN)."""
+    B = s.shape[0]
+    full = torch.ones(B, sum(NVEC), dtype=torch.bool)
+    valid_now = torch.split(full if mask is None else mask, NVEC, dim=1)  # n x (B, K^k)
+    valid_next = torch.split(full if mask_next is None else mask_next, NVEC, dim=1)
     gamma, n, not_done = agent.config.gamma, len(NVEC), 1 - d
     with torch.no_grad():
         if kind in ("dqn", "ddqn"):
             joint = list(itertools.product(*(range(K) for K in NVEC)))  # flat index order
-            valid = torch.stack([valid_next[0][:, j[0]] & valid_next[1][:, j[1]] & valid_next[2][:, j[2]] for j in joint], 1)
-            none = torch.zeros(64, 0, dtype=torch.long)
+            valid = torch.stack([valid_next[0][:, j[0]] & valid_next[1][:, j[1]] & valid_next[2][:, j[2]]
+                                 for j in joint], 1)
+            none = torch.zeros(B, 0, dtype=torch.long)
             q_target = hand_q(agent.q_target, 0, s_next, none)
             if kind == "dqn":
                 v = q_target.masked_fill(~valid, -torch.inf).max(-1).values
             else:
                 v, _ = hand_double_q(agent, 0, s_next, none, valid)
-            expected = (r + gamma * not_done * v)[:, None]
             flat = torch.as_tensor([joint.index(tuple(row)) for row in a.tolist()])[:, None]
-            y = agent.targets(s, flat, r, s_next, d, mask, mask_next)
-        else:
-            if kind == "branch" or target == "paper":  # the greedy chain at s' (branch: each head alone)
-                v, prefix = [], torch.zeros(64, 0, dtype=torch.long)
-                for k in range(n):
-                    v_k, best = hand_double_q(agent, k, s_next, prefix, valid_next[k])
-                    v.append(v_k)
-                    prefix = torch.cat([prefix, best[:, None]], dim=1)
-            else:  # code and chain read the transition's own prefix
-                v = [hand_double_q(agent, k, s_next, a[:, :k], valid_next[k])[0] for k in range(n)]
-            if kind == "branch":
-                expected = (r + gamma * not_done * sum(v) / n)[:, None].expand(-1, n)
-            elif target == "chain":
-                now = [hand_double_q(agent, k, s, a[:, :k], valid_now[k])[0] for k in (1, 2)]
-                expected = torch.stack([now[0], now[1], r + gamma * not_done * v[0]], dim=1)
-            else:  # y^1 from V^2, y^2 from V^3, y^3 from V^1
-                expected = torch.stack([r + gamma * not_done * v[j] for j in (1, 2, 0)], dim=1)
-            y = agent.targets(s, a, r, s_next, d, mask, mask_next)
-    torch.testing.assert_close(y, expected)
+            return (r + gamma * not_done * v)[:, None], flat
+        if kind == "branch" or target == "paper":  # the greedy chain at s' (branch: each head alone)
+            v, prefix = [], torch.zeros(B, 0, dtype=torch.long)
+            for k in range(n):
+                v_k, best = hand_double_q(agent, k, s_next, prefix, valid_next[k])
+                v.append(v_k)
+                prefix = torch.cat([prefix, best[:, None]], dim=1)
+        else:  # code and chain read the transition's own prefix
+            v = [hand_double_q(agent, k, s_next, a[:, :k], valid_next[k])[0] for k in range(n)]
+        if kind == "branch":
+            return (r + gamma * not_done * sum(v) / n)[:, None].expand(-1, n), a
+        if target == "chain":
+            now = [hand_double_q(agent, k, s, a[:, :k], valid_now[k])[0] for k in (1, 2)]
+            return torch.stack([now[0], now[1], r + gamma * not_done * v[0]], dim=1), a
+        return torch.stack([r + gamma * not_done * v[j] for j in (1, 2, 0)], dim=1), a  # y^k from V^j
 
 
 def test_the_readings_differ_on_the_same_transitions():

@@ -80,7 +80,8 @@ def test_max_moving_refuses_a_joint_action_that_moves_too_many_axes():
     _, r, terminated, _, info = env.step([UP, DOWN, STAY])  # two axes move: allowed
     assert (r, terminated, info["is_success"], env.position.tolist()) == (2.0, False, False, [3, 1, 2])
     _, r, terminated, truncated, info = env.step([UP, DOWN, UP])  # three: illegal, in place
-    assert (r, terminated, truncated, info["is_success"], env.position.tolist()) == (-10.0, True, False, False, [3, 1, 2])
+    assert (r, terminated, truncated, info["is_success"],
+            env.position.tolist()) == (-10.0, True, False, False, [3, 1, 2])
     env.reset(seed=0)
     env.position = np.array([3, 1, 2])
     _, r, terminated, _, info = env.step([UP, DOWN, STAY])  # the target in two moving axes

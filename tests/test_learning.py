@@ -104,7 +104,9 @@ def deep_sparse_maze(target="paper", gamma=0.99, agent="man", seed=0) -> tuple[f
     Success alone cannot tell the two apart: what a myopic agent learns at the target's
     neighbours generalises, and from random starts γ = 0 succeeded 0.11 to 0.79 of the time
     over the seeds and kernel paths below."""
-    make = lambda **start: envs.MazeEnv(2, size=10, max_steps=30, target=SPARSE_TARGET, reward="sparse", **start)  # noqa: E731
+    def make(**start):
+        return envs.MazeEnv(2, size=10, max_steps=30, target=SPARSE_TARGET, reward="sparse", **start)
+
     result = man.train(make, agent=agent, target=target, gamma=gamma, steps=6_000, eval_every=0, eval_episodes=100,
                        learning_starts=500, eps_decay_steps=3_000, hidden=(64, 64), lr=1e-3, seed=seed)
     net = result.agent.q_online
@@ -149,7 +151,8 @@ def test_deep_man_solves_a_small_2d_maze():
 def maze_3d(config: man.Config, obs: str, seed=0) -> man.Evaluation:
     """The paper's 3-D maze (20 cells per axis, random start and target), 16k steps."""
     settings = dataclasses.asdict(config)
-    return man.train(lambda: envs.MazeEnv(3, obs=obs), **{**settings, "steps": 16_000, "eval_every": 0, "seed": seed}).final
+    return man.train(lambda: envs.MazeEnv(3, obs=obs),
+                     **{**settings, "steps": 16_000, "eval_every": 0, "seed": seed}).final
 
 
 def test_the_maze_defaults_solve_a_3d_maze():

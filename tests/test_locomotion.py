@@ -126,7 +126,8 @@ def test_an_episode_of_a_seed_is_the_same_in_a_new_env_and_an_old_one():
     old = locomotion("HopperBulletEnv-v0")
     episode(old, seed=1)
     again = episode(old)
-    assert all(np.array_equal(a[0], b[0]) and a[1] == b[1] for a, b in zip(episode(locomotion("HopperBulletEnv-v0")), again))
+    assert all(np.array_equal(a[0], b[0]) and a[1] == b[1] for a,
+               b in zip(episode(locomotion("HopperBulletEnv-v0")), again))
 
 
 @needs_locomotion
@@ -190,7 +191,8 @@ def test_without_the_locomotion_extra_the_error_names_its_pip_command(tmp_path, 
 def test_a_discretised_run_killed_mid_episode_resumes_bit_for_bit(tmp_path):
     """HalfCheetah's episodes last 1,000 steps: the checkpoint at step 700 is mid-episode, and
     the resumed env is a new one, replayed (envs.Replayed)."""
-    short = ["HalfCheetahBulletEnv-v0", "--bins", "5", "--learning-starts", "200", "--hidden", "16", "--eval-every", "500",
+    short = ["HalfCheetahBulletEnv-v0", "--bins", "5", "--learning-starts", "200", "--hidden", "16", "--eval-every",
+             "500",
              "--eval-steps", "0", "--eval-episodes", "1", "--steps", "2500", "--checkpoint-every", "700", "--quiet"]
     assert man_("train", *short, "--out", tmp_path / "whole").exit_code == 0
     part = tmp_path / "part"
@@ -214,7 +216,8 @@ def test_a_discretised_run_killed_mid_episode_resumes_bit_for_bit(tmp_path):
 def test_compare_and_plot_take_discretised_runs(tmp_path):
     out = tmp_path / "cmp"
     result = man_("compare", "HopperBulletEnv-v0", "--bins", 3, "--agents", "man,branch", "--seeds", 1, "--steps", 200,
-                  "--learning-starts", 100, "--eval-every", 100, "--eval-steps", 0, "--eval-episodes", 2, "--hidden", 16,
+                  "--learning-starts", 100, "--eval-every", 100, "--eval-steps", 0, "--eval-episodes", 2, "--hidden",
+                  16,
                   "--jobs", 2, "--out", out, "--quiet")
     assert result.exit_code == 0, result.output
     rows = (out / "summary.csv").read_text().splitlines()
@@ -233,17 +236,21 @@ def test_compare_and_plot_take_discretised_runs(tmp_path):
     record.mkdir()
     (record / "curves.csv").write_text("env,agent,step,mean,std\nHopperBulletEnv-v0,man,100,-5.0,0.0\n"
                                        "HopperBulletEnv-v0,dqn,100000,12.5,3.25\nHopperBulletEnv-v0,dqn,300000,40.0,2.0\n")
-    (record / "runs.csv").write_text("env,agent,run,steps,wall_s,steps_per_s\nHopperBulletEnv-v0,man,old,200,1.0,200.0\n"
+    (record / "runs.csv").write_text("env,agent,run,steps,wall_s,steps_per_s\n"
+                                     "HopperBulletEnv-v0,man,old,200,1.0,200.0\n"
                                      "HopperBulletEnv-v0,dqn,a,300000,1000.0,300.0\nHopperBulletEnv-v0,dqn,b,300000,1500.0,200.0\n")
     assert table.main([str(out), "--out", str(record)]) == 0
     curves = {(r["agent"], int(r["step"])): float(r["mean"]) for r in csv.DictReader(open(record / "curves.csv"))}
     for agent in ("man", "branch"):
-        evals = {int(r["step"]): float(r["mean_return"]) for r in csv.DictReader(open(out / f"HopperBulletEnv-v0-{agent}-s0" / "eval.csv"))}
+        rows_of_eval = csv.DictReader(open(out / f"HopperBulletEnv-v0-{agent}-s0" / "eval.csv"))
+        evals = {int(r["step"]): float(r["mean_return"]) for r in rows_of_eval}
         assert {step: mean for (a, step), mean in curves.items() if a == agent} == pytest.approx(evals, abs=1e-4)
     assert curves["dqn", 100_000] == 12.5 and curves["dqn", 300_000] == 40.0
     rows = {r["agent"]: r for r in csv.DictReader(open(record / "table.csv")) if r["source"] == "ours"}
-    assert (rows["DQN"]["seeds"], rows["DQN"]["100k"], rows["DQN"]["300k"], rows["DQN"]["500k"]) == ("2", "12 ± 3", "40 ± 2", "")
-    assert rows["DQN"]["wall_s"] == "1000 / 1500" and rows["MAN"]["seeds"] == "1" and "old" not in (record / "runs.csv").read_text()
+    assert (rows["DQN"]["seeds"], rows["DQN"]["100k"], rows["DQN"]["300k"],
+            rows["DQN"]["500k"]) == ("2", "12 ± 3", "40 ± 2", "")
+    assert rows["DQN"]["wall_s"] == "1000 / 1500" and rows["MAN"]["seeds"] == "1"
+    assert "old" not in (record / "runs.csv").read_text()
     assert (record / "Hopper.png").is_file()
     # a run's config.json, summary.json and eval.csv alone (what is committed of a run, without
     # its weights) give the table what its whole folder gives
@@ -251,7 +258,8 @@ def test_compare_and_plot_take_discretised_runs(tmp_path):
     for agent in ("man", "branch"):
         (small / f"HopperBulletEnv-v0-{agent}-s0").mkdir(parents=True)
         for name in ("config.json", "summary.json", "eval.csv"):
-            (small / f"HopperBulletEnv-v0-{agent}-s0" / name).write_bytes((out / f"HopperBulletEnv-v0-{agent}-s0" / name).read_bytes())
+            run = f"HopperBulletEnv-v0-{agent}-s0"
+            (small / run / name).write_bytes((out / run / name).read_bytes())
     assert table.main([str(small), "--out", str(tmp_path / "from-small")]) == 0
     assert table.main([str(out), "--out", str(tmp_path / "from-folders")]) == 0
     for name in ("table.csv", "curves.csv", "runs.csv"):

@@ -1,8 +1,7 @@
 """The mutation check (tests/mutate.py) cannot rot: every mutant still finds its source text."""
 
-import pytest
-
 import mutate  # tests/mutate.py: tests/ is on the path
+import pytest
 
 
 @pytest.mark.parametrize("m", mutate.MUTANTS, ids=lambda m: m.name)

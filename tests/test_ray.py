@@ -42,7 +42,8 @@ def test_a_comparison_on_ray_writes_what_the_local_one_writes(tmp_path):
     finished(compare(*args, "--ray", "local", "--jobs", 2, out=tmp_path / "ray"))
     assert without_wall_time(tmp_path / "ray" / "summary.csv") == without_wall_time(tmp_path / "local" / "summary.csv")
     for run in ("maze-2d-man-s0", "maze-2d-dqn-s0"):
-        assert (tmp_path / "ray" / run / "metrics.csv").read_bytes() == (tmp_path / "local" / run / "metrics.csv").read_bytes()
+        ray_run, local_run = tmp_path / "ray" / run, tmp_path / "local" / run
+        assert (ray_run / "metrics.csv").read_bytes() == (local_run / "metrics.csv").read_bytes()
 
 
 def process_of(run_dir: Path) -> tuple[int, int]:
@@ -77,7 +78,8 @@ def test_a_run_whose_ray_worker_is_killed_resumes_and_ends_as_the_uninterrupted_
     finished(reference)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert "wall_s_resumed" in summary  # the retried task resumed from the checkpoint, it did not start afresh
-    assert (run_dir / "metrics.csv").read_bytes() == (tmp_path / "local" / "maze-2d-man-s0" / "metrics.csv").read_bytes()
+    local = tmp_path / "local" / "maze-2d-man-s0"
+    assert (run_dir / "metrics.csv").read_bytes() == (local / "metrics.csv").read_bytes()
     assert not Path(f"/proc/{train}").exists() or b"zombie" in Path(f"/proc/{train}/status").read_bytes().lower()
 
 
@@ -105,12 +107,14 @@ def test_a_run_whose_node_is_lost_resumes_on_another_node_and_ends_as_the_uninte
     finally:
         cluster.shutdown()
     assert "wall_s_resumed" in json.loads((run_dir / "summary.json").read_text())  # resumed on the other node
-    assert (run_dir / "metrics.csv").read_bytes() == (tmp_path / "local" / "maze-2d-man-s0" / "metrics.csv").read_bytes()
+    local = tmp_path / "local" / "maze-2d-man-s0"
+    assert (run_dir / "metrics.csv").read_bytes() == (local / "metrics.csv").read_bytes()
 
 
 @pytest.mark.parametrize("how", ["SIGINT", "SIGTERM"])  # Ctrl-C, and kill (a batch system's stop)
 def test_ctrl_c_on_the_driver_stops_the_runs_at_a_checkpoint_and_the_same_command_goes_on(how, tmp_path):
-    args = ["--agents", "man", "--steps", 20000, "--eval-every", 0, "--checkpoint-every", 1000, "--ray", "local", "--jobs", 1]
+    args = ["--agents", "man", "--steps", 20000, "--eval-every", 0, "--checkpoint-every", 1000, "--ray", "local",
+            "--jobs", 1]
     process = compare(*args, out=tmp_path / "ray")
     run_dir = (tmp_path / "ray" / "maze-2d-man-s0").resolve()
     wait_for_a_checkpoint(process, run_dir)

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from test_deep import reference_of, stacked_like  # tests/ is on the path
 
 import man
-from test_deep import reference_of, stacked_like  # tests/ is on the path
 
 ROOT = Path(__file__).resolve().parent.parent
 ALLOWED_IMPORTS = {"copy", "math", "collections", "numpy", "torch", "gymnasium"}  # the standard library and these
@@ -47,7 +47,8 @@ def used_before_defined(source: str) -> list[str]:
 
     def globals_of(t):
         names = set(t.get_globals()) if t.get_type() == "function" else set()
-        names |= {s.get_name() for s in t.get_symbols() if s.is_global() or (t.get_type() == "module" and s.is_referenced())}
+        names |= {s.get_name() for s in t.get_symbols()
+                  if s.is_global() or (t.get_type() == "module" and s.is_referenced())}
         for child in t.get_children():
             names |= globals_of(child)
         return names
@@ -140,7 +141,8 @@ DRIVER = textwrap.dedent('''
     greedy = lambda q: lambda s: greedy_chain(q, torch.as_tensor(s)[None])[0].numpy()  # noqa: E731
     untrained, _ = reference_train(GoalMaze(), steps=0, seed=seed)
     learned, curve = reference_train(GoalMaze(), steps=steps, eps_decay_steps=steps // 2, seed=seed)
-    assert all(1 <= step <= steps for step, _ in curve) and [step for step, _ in curve] == sorted(step for step, _ in curve)
+    ends = [step for step, _ in curve]
+    assert all(1 <= step <= steps for step in ends) and ends == sorted(ends)
     print(json.dumps({"learned": greedy_success(greedy(learned)), "untrained": greedy_success(greedy(untrained))}))
 ''')
 
@@ -190,7 +192,8 @@ def lesson_returns(seed=0) -> list[float]:
     """The lesson's curve as ``python reference.py`` prints it, at any seed: the mean return of the
     episodes that ended in each 1,000 steps."""
     _, curve = man.reference_train(man.Grid(), steps=6_000, eps_decay_steps=2_000, seed=seed)
-    return [float(np.mean([ret for step, ret in curve if end - 1_000 < step <= end])) for end in range(1_000, 6_001, 1_000)]
+    return [float(np.mean([ret for step,
+                           ret in curve if end - 1_000 < step <= end])) for end in range(1_000, 6_001, 1_000)]
 
 
 def test_the_loop_takes_any_multidiscrete_start_and_refuses_other_spaces_in_one_sentence():
@@ -213,7 +216,8 @@ def test_the_loop_takes_any_multidiscrete_start_and_refuses_other_spaces_in_one_
             self.observation_space, self.action_space = obs, action
 
     box = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
-    for obs, action in ((box, gym.spaces.Discrete(9)), (gym.spaces.Box(-1.0, 1.0, (2, 2), np.float32), man.Grid.action_space)):
+    for obs, action in ((box, gym.spaces.Discrete(9)),
+                        (gym.spaces.Box(-1.0, 1.0, (2, 2), np.float32), man.Grid.action_space)):
         with pytest.raises(ValueError, match="flat Box observation and a flat MultiDiscrete action, not") as error:
             man.reference_train(Spaces(obs, action), steps=1)
         assert "\n" not in str(error.value)
@@ -236,7 +240,8 @@ def test_the_agent_on_its_stacked_networks_computes_what_the_reference_networks_
             p.add_(0.1 * torch.randn_like(p))
     online, offline = man_reference(agent)
     rng = np.random.default_rng(0)
-    batch = man.Batch(rng.normal(size=(32, 5)).astype(np.float32), np.stack([rng.integers(K, size=32) for K in nvec], -1),
+    batch = man.Batch(rng.normal(size=(32, 5)).astype(np.float32),
+                      np.stack([rng.integers(K, size=32) for K in nvec], -1),
                       rng.normal(size=32).astype(np.float32), rng.normal(size=(32, 5)).astype(np.float32),
                       (rng.random(32) < 0.2).astype(np.float32))
     s, a, r, s_next, d = (torch.as_tensor(x) for x in batch[:5])

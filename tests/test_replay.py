@@ -72,7 +72,8 @@ def test_a_terminal_next_state_with_no_valid_action_gives_the_reward_as_target()
     rng = np.random.default_rng(0)
     for t in range(8):
         empty = np.zeros(mask_dim, bool)
-        buffer.add(rng.normal(size=3), [t % 3, t % 2], float(t), rng.normal(size=3), True, np.ones(mask_dim, bool), empty)
+        buffer.add(rng.normal(size=3), [t % 3, t % 2], float(t), rng.normal(size=3), True, np.ones(mask_dim, bool),
+                   empty)
     batch = buffer.sample(8, Everything())
     assert batch.mask_next.all()
     for kind in man.AGENTS:

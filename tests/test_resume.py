@@ -50,7 +50,8 @@ def reference(tmp_path_factory):
 
 def start(out):
     """``man train`` in its own process; returns once it has written its first checkpoint."""
-    process = subprocess.Popen([sys.executable, "-m", "cli", "train", "maze", "--steps", "6000", *RUN, "--out", str(out)],
+    process = subprocess.Popen([sys.executable, "-m", "cli", "train", "maze", "--steps", "6000", *RUN, "--out",
+                                str(out)],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while not (out / "checkpoint.pt").exists():
@@ -117,7 +118,8 @@ def test_a_comparison_killed_stops_its_runs_at_a_checkpoint(reference, tmp_path)
     the comparison died and left its runs going, and a second one wrote beside them.)"""
     out = tmp_path / "c"
     run = out / "maze-3d-man-s0"
-    compare = [str(a) for a in ("compare", "maze", "--agents", "man", "--seeds", 1, "--steps", 6000, *RUN, "--out", out)]
+    compare = [str(a) for a in ("compare", "maze", "--agents", "man", "--seeds", 1, "--steps", 6000, *RUN, "--out",
+                                out)]
     process = subprocess.Popen([sys.executable, "-m", "cli", *compare], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                text=True)
     deadline = time.time() + 120
@@ -134,7 +136,8 @@ def test_a_comparison_killed_stops_its_runs_at_a_checkpoint(reference, tmp_path)
     finally:
         os.close(fd)
     result = man_(*compare)
-    assert result.exit_code == 0 and "(1 resumed from their checkpoints)" in " ".join(result.output.split()), result.output
+    assert result.exit_code == 0, result.output
+    assert "(1 resumed from their checkpoints)" in " ".join(result.output.split()), result.output
     same_run(reference, run)
 
 
@@ -157,7 +160,8 @@ def test_resume_lengthens_a_finished_run_and_refuses_other_options(reference, tm
     result = man_("train", "--resume", short)  # finished, and no --steps beyond it: left alone
     assert result.exit_code == 0 and "nothing to continue" in result.output
     assert {p.name: p.read_bytes() for p in short.iterdir()} == before
-    (short / "best.pt").write_bytes((reference / "model.pt").read_bytes())  # best.pt of rows the checkpoint does not hold
+    # best.pt of rows the checkpoint does not hold
+    (short / "best.pt").write_bytes((reference / "model.pt").read_bytes())
     before_wall = json.loads((short / "summary.json").read_text())["wall_s"]
     assert man_("train", "--resume", short, "--steps", 6000, "--threads", 2).exit_code == 0  # a machine with more cores
     same_run(reference, short)  # best.pt comes back from the checkpoint
@@ -180,7 +184,8 @@ def test_a_crash_while_writing_keeps_the_previous_checkpoint(reference, tmp_path
     monkeypatch.setattr(harness.runfolder.torch, "save", dies_half_way)
     trainer = man.Trainer(envs.MazeEnv(3), man.Config(steps=10, hidden=(16,)))
     with pytest.raises(OSError):
-        harness.runfolder.save_checkpoint(out, trainer, types.SimpleNamespace(metric_rows=[], eval_rows=[], best_weights=None,
+        harness.runfolder.save_checkpoint(out, trainer,
+                                          types.SimpleNamespace(metric_rows=[], eval_rows=[], best_weights=None,
                                                                               wall_s=lambda: 0.0))
     assert (out / "checkpoint.pt").read_bytes() == good
 
@@ -204,7 +209,8 @@ def test_divergence_before_any_checkpoint_says_none_was_kept(tmp_path):
 
 def test_metrics_csv_grows_row_by_row_before_any_checkpoint(tmp_path):
     out = tmp_path / "run"
-    process = subprocess.Popen([sys.executable, "-m", "cli", "train", "maze", "--steps", "100000", "--checkpoint-every", "0",
+    process = subprocess.Popen([sys.executable, "-m", "cli", "train", "maze", "--steps", "100000", "--checkpoint-every",
+                                "0",
                                 "--eval-every", "0", "--hidden", "16", "--quiet", "--out", str(out)],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline, metrics = time.time() + 60, out / "metrics.csv"
@@ -223,7 +229,8 @@ def test_metrics_csv_grows_row_by_row_before_any_checkpoint(tmp_path):
 def test_a_reader_of_stdout_that_goes_away_costs_no_file(tmp_path):
     """``man train maze | head -1``: the pipe closes before the run prints anything."""
     out = tmp_path / "run"
-    process = subprocess.Popen([sys.executable, "-m", "cli", "train", "maze", "--steps", "300", "--learning-starts", "100",
+    process = subprocess.Popen([sys.executable, "-m", "cli", "train", "maze", "--steps", "300", "--learning-starts",
+                                "100",
                                 "--hidden", "16", "--eval-episodes", "2", "--out", str(out)],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     process.stdout.close()
@@ -282,7 +289,8 @@ def test_ctrl_c_while_starting_is_one_line_and_writes_nothing(tmp_path):
         time.sleep(0.001)
     process.send_signal(signal.SIGINT)
     _, stderr = process.communicate(timeout=60)
-    assert process.returncode == 130 and stderr.strip() == "man: interrupted while starting; nothing was written", stderr
+    assert process.returncode == 130, stderr
+    assert stderr.strip() == "man: interrupted while starting; nothing was written", stderr
     assert not (tmp_path / "run").exists()
 
 

@@ -1,8 +1,8 @@
 """Every setting declared once: the ``man.Config`` field is the only place that says its
-default and its help; ``man train``'s options, ``man compare``'s and the README's table of
-options are held to it here, by reading each of them apart.
+default and its help; ``man train``'s options, ``man compare``'s and the table of options in
+docs/agents.md are held to it here, by reading each of them apart.
 
-    python tests/test_settings.py     # write the README's table of options afresh
+    python tests/test_settings.py     # write the table of options in docs/agents.md afresh
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import cli  # noqa: E402
 import man  # noqa: E402
 from harness.settings import options_table  # noqa: E402
 
-README = Path(__file__).resolve().parent.parent / "README.md"
+OPTIONS_PAGE = Path(__file__).resolve().parent.parent / "docs" / "agents.md"  # the page with the table of options
 BEGIN, END = "<!-- the options of man train:", "<!-- end of the options of man train -->"
 
 
@@ -83,8 +83,8 @@ def test_a_config_option_reaches_the_config_of_the_run():
     assert settings == {**changed, "hidden": (3, 4)}
 
 
-def test_the_readme_table_of_options_is_the_commands():
-    text = README.read_text()
+def test_the_table_of_options_in_docs_is_the_commands():
+    text = OPTIONS_PAGE.read_text()
     table = text[text.index(BEGIN):text.index(END)].split("\n", 1)[1].strip()
     assert table == options_table(command("train")), "run python tests/test_settings.py to write it afresh"
     rows = {row.split(" | ")[0].strip("| `").split("` / `")[0]: row for row in table.splitlines()[2:]}
@@ -110,10 +110,13 @@ def test_each_options_panel_and_bounds_are_its_fields_setting():
         option, meta = options[field.name], field.metadata
         assert option.rich_help_panel == meta["panel"], field.name
         if field.type in ("int", "float"):
-            assert (getattr(option.type, "min", None), getattr(option.type, "max", None)) == (meta["at_least"], meta["at_most"])
+            assert (getattr(option.type, "min", None),
+                    getattr(option.type, "max", None)) == (meta["at_least"], meta["at_most"])
     assert (options["steps"].rich_help_panel, options["steps"].type.min) == ("Run", 1)
-    assert (options["gamma"].rich_help_panel, options["gamma"].type.min, options["gamma"].type.max) == ("Algorithm", 0, 1)
-    for name, bad, said in (("steps", 0, "steps must be at least 1, not 0"), ("gamma", 1.5, "gamma must be in [0, 1], not 1.5"),
+    assert (options["gamma"].rich_help_panel, options["gamma"].type.min,
+            options["gamma"].type.max) == ("Algorithm", 0, 1)
+    for name, bad, said in (("steps", 0, "steps must be at least 1, not 0"), ("gamma", 1.5, "gamma must be in [0, 1], "
+                                                                                            "not 1.5"),
                             ("tau", 0.0, "tau must be in (0, 1], not 0.0"), ("lr", 0.0, "lr must be positive, not 0.0"),
                             ("hidden", (8, 0), "hidden must be at least 1, not (8, 0)")):
         with pytest.raises(ValueError, match=re.escape(said)):
@@ -130,10 +133,10 @@ def test_the_agent_is_made_from_a_config_and_has_no_defaults_of_its_own():
 
 
 def write_readme():
-    text = README.read_text()
+    text = OPTIONS_PAGE.read_text()
     start, end = text.index(BEGIN), text.index(END)
     head = text[start:].split("\n", 1)[0]
-    README.write_text(text[:start] + head + "\n" + options_table(command("train")) + "\n" + text[end:])
+    OPTIONS_PAGE.write_text(text[:start] + head + "\n" + options_table(command("train")) + "\n" + text[end:])
 
 
 if __name__ == "__main__":

@@ -370,6 +370,8 @@ def test_man_train_stack_and_eval_save_images(tmp_path):
 
     assert matplotlib.image.imread(images[0]).shape[:2] == (240, 400)
     maze = tmp_path / "maze"
-    assert runner.invoke(cli.app, ["train", "maze", "--steps", "20", "--eval-episodes", "1", "--out", str(maze), "--quiet"]).exit_code == 0
+    assert runner.invoke(cli.app,
+                         ["train", "maze", "--steps", "20", "--eval-episodes", "1", "--out", str(maze),
+                          "--quiet"]).exit_code == 0
     result = runner.invoke(cli.app, ["eval", str(maze), "--save-images"])
     assert result.exit_code == 2 and "does not render images" in result.output

@@ -2,7 +2,6 @@
 convergence claim are checked at sizes that run fast."""
 
 import sys
-from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner

@@ -130,7 +130,8 @@ def test_the_run_uses_its_tau():
     for tau, equal in ((1.0, True), (0.005, False)):
         trainer = walk_trainer(Walk(truncate_at=3), agent="man", tau=tau)
         trainer.run()
-        same = [torch.equal(p, q) for p, q in zip(trainer.agent.q_online.parameters(), trainer.agent.q_target.parameters())]
+        same = [torch.equal(p, q) for p,
+                q in zip(trainer.agent.q_online.parameters(), trainer.agent.q_target.parameters())]
         assert all(same) == equal and any(same) == equal, tau
 
 
