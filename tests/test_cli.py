@@ -5,6 +5,7 @@ import dataclasses
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -528,9 +529,18 @@ def test_plot_tables_keep_their_numbers_whole_at_80_columns_and_one_point_curves
     assert result.exit_code == 0 and "±" in result.output
     assert not re.search(r"±\s*│", result.output), result.output  # '±' last in its line of the cell
     rows = [line for line in result.output.splitlines() if line.startswith("│")]
-    # each row tells its env and agent: at 80 columns rich had narrowed those columns to nothing
     assert [(row.split("│")[1].strip(), row.split("│")[2].strip()) for row in rows] == [
         (f"maze {d}-D", agent) for d in (2, 3) for agent in ("MAN", "BRANCH")], result.output
+    # a table wider than 80 columns (a long env name): rich had narrowed env and agent to nothing
+    wide = tmp_path / "wide"
+    for run in ("maze-2d-man-s0", "maze-2d-branch-s0"):
+        shutil.copytree(out / run, wide / run)
+        config = json.loads((wide / run / "config.json").read_text())
+        config.update(env="HalfCheetahBulletEnv-v0", env_kwargs={"env": "HalfCheetahBulletEnv-v0", "bins": 5})
+        (wide / run / "config.json").write_text(json.dumps(config))
+    shown = man_("plot", wide, "--out", tmp_path / "wide-plot").output
+    names = [row.split("│")[1].strip() + row.split("│")[2].strip() for row in shown.splitlines() if row.startswith("│")]
+    assert all(name for name in names) and "HalfCheetahBulletE" in shown and "BRANCH" in shown, shown
     assert all(points > 1 for points, _ in lines["return.png"])
     one = man_("compare", "maze", "--dims", "2", "--agents", "man", "--seeds", 1, "--out", tmp_path / "one",
                "--eval-every", "500", *TINY[:4], *TINY[6:])
