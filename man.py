@@ -670,17 +670,29 @@ class QNetworks(nn.Module):
         f = features
         if f.u is None or len(f.coded) > k or any(seen is not a_i for seen, a_i in zip(f.coded, a)):  # a new chain
             f.u, f.coded = torch.zeros((f.phi.shape[1], self.width), dtype=f.phi.dtype, device=f.phi.device), []
+            f.u[:, : self.features] = f.phi[k]
+        elif f.phi.stride(0):  # φ^k of a torso per head (the CNNs); a shared one is in u already
+            f.u[:, : self.features] = f.phi[k]
         for i in range(len(f.coded), k):
             if self.enriched:
                 f.u.scatter_(1, (self.offsets[i] + a[i])[:, None], 1.0)  # u^{i+2} = (u^{i+1}, a^{i+1})
             f.coded.append(a[i])
-        f.u[:, : self.features] = f.phi[k]
-        h, layers = f.u, self.layers()
-        for layer, (weight, bias) in enumerate(layers):
-            h = torch.addmm(bias[k], h, weight[k])  # (B, out)
-            if layer < len(layers) - 1:
-                h = torch.relu(h)
+        h = f.u
+        *hidden, (weight, bias) = self.head(k)
+        for hidden_weight, hidden_bias in hidden:
+            h = torch.relu(torch.addmm(hidden_bias, h, hidden_weight))  # (B, out)
+        h = torch.addmm(bias, h, weight)
         return masked(h[:, : self.nvec[k]], None if f.valid is None else f.valid[k])
+
+    def head(self, k):
+        """The (weight, bias) of each layer of head k: views into the stacked parameters, made once
+        (indexing a parameter costs as much as a batch-1 matmul) and again when the parameters are
+        other tensors (a copy of the module, a move to another device)."""
+        key = next(iter(self.weights._parameters.values())).data_ptr()
+        if getattr(self, "_heads_key", None) != key:
+            self._heads = [[(weight[i], bias[i]) for weight, bias in self.layers()] for i in range(self.n)]
+            self._heads_key = key
+        return self._heads[k]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -722,6 +734,7 @@ class Agent:
         self.q_target = copy.deepcopy(self.q_online).requires_grad_(False)
         # fused Adam: one kernel for all parameters
         self.optimizer = torch.optim.Adam(self.q_online.parameters(), lr=config.lr, eps=config.adam_eps, fused=True)
+        self.adam_state = None  # Adam's state, as the kernel takes it (adam_step)
         self.rng = np.random.default_rng(config.seed)  # exploration
         self.epsilon, self.updates = 1.0, 0
         # the rule of reference_targets: MAN's reading, or the baseline's own
@@ -763,12 +776,30 @@ class Agent:
             None if x is None else torch.as_tensor(x, device=self.device) for x in batch)
         a = a_env if self.factored else flat_index(a_env, self.env_nvec)[:, None]  # (B, n)
         loss = self.loss(self.state(s, mask), a, r, self.state(s_next, mask_next), terminated)
-        self.optimizer.zero_grad(set_to_none=True)
+        for p in self.optimizer.param_groups[0]["params"]:
+            p.grad = None
         loss.backward()
-        self.optimizer.step()
+        self.adam_step()
         self.updates += 1
         update_target(self.q_target, self.q_online, self.updates, self.config.tau, self.config.target_update_every)
         return loss.item()
+
+    def adam_step(self):
+        """The optimizer's step as torch.optim.Adam(fused=True) takes it, the same kernel on the same
+        state, without the bookkeeping around it, which costs as much as the kernel on these networks.
+        The first step, and the first after a load, goes through the optimizer, which makes the state."""
+        if self.adam_state is None:
+            self.optimizer.step()
+            group = self.optimizer.param_groups[0]
+            state = [self.optimizer.state[p] for p in group["params"]]
+            self.adam_state = (group["params"], [s["exp_avg"] for s in state], [s["exp_avg_sq"] for s in state],
+                               [s["step"] for s in state], group)
+            return
+        params, exp_avgs, exp_avg_sqs, steps, group = self.adam_state
+        torch._foreach_add_(steps, 1)
+        torch._fused_adam_(params, [p.grad for p in params], exp_avgs, exp_avg_sqs, [], steps, amsgrad=False,
+                           lr=group["lr"], beta1=group["betas"][0], beta2=group["betas"][1], weight_decay=0.0,
+                           eps=group["eps"], maximize=False, grad_scale=None, found_inf=None)
 
     def valid(self, mask):
         """The valid outputs of each head from the env's mask of sub-actions (see :class:`Batch`):
@@ -792,6 +823,7 @@ class Agent:
     def load_training_state(self, state):
         self.load_state_dict(state)
         self.optimizer.load_state_dict(state["optimizer"])
+        self.adam_state = None  # the loaded tensors are others
         self.rng.bit_generator.state = state["rng"]
         self.updates, self.epsilon = state["updates"], state["epsilon"]
 

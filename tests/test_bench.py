@@ -73,3 +73,22 @@ def test_the_gpu_check_reports_a_part_that_raises_and_goes_on(capsys, monkeypatc
     assert "FAILED maze man: raised RuntimeError at gpu_check.py:" in out
     assert "an illegal memory access was encountered" in out and "second line" not in out
     assert "FAILED nowhere man: raised ValueError at gpu_check.py:" in out and "2 checks failed" in out
+
+
+sb3_spec = importlib.util.spec_from_file_location("sb3_maze",
+                                                  Path(__file__).resolve().parent.parent / "bench" / "sb3_maze.py")
+sb3_maze = importlib.util.module_from_spec(sb3_spec)
+sb3_spec.loader.exec_module(sb3_maze)
+
+
+def test_sb3_is_set_up_as_man_train_maze_runs():
+    """man train maze: 128-128, lr 1e-4, batch 32, γ 0.5, τ 0.005 every step, 1,000 random steps,
+    then ε from 1 to 0.1 over 10,000 steps: SB3 decays from step 0, so over 11,000 of 60,000."""
+    settings = sb3_maze.sb3_settings(60_000)
+    assert settings["exploration_fraction"] == pytest.approx(11_000 / 60_000)
+    assert (settings["exploration_initial_eps"], settings["exploration_final_eps"]) == (1.0, 0.1)
+    assert settings["policy_kwargs"] == {"net_arch": [128, 128]}
+    assert (settings["learning_rate"], settings["batch_size"], settings["gamma"], settings["tau"]) == (1e-4, 32, 0.5,
+                                                                                                      0.005)
+    assert (settings["learning_starts"], settings["train_freq"], settings["gradient_steps"],
+            settings["target_update_interval"]) == (1_000, 1, 1, 1)

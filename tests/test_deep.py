@@ -1,5 +1,6 @@
 """Equivalence tier: the deep agent against paths that must agree with it."""
 
+import copy
 import itertools
 
 import numpy as np
@@ -124,20 +125,38 @@ def test_stacked_networks_equal_the_reference_networks():
             assert (grad[w_in:] == 0).all() and (grad[:, w_out:] == 0).all()  # padding stays zero
 
 
-def test_one_encoding_serves_any_prefix_in_any_order():
+@pytest.mark.parametrize("obs_shape", [(4,), (4, 84, 84)], ids=["flat", "frames, a CNN per head"])
+def test_one_encoding_serves_any_prefix_in_any_order(obs_shape):
     """level(k, phi, a) is Q^{k+1} at the enriched state of a's first k sub-actions whatever the
-    calls before it on the same phi: a chain's codes, kept between its levels, are not another's."""
+    calls before it on the same phi: a chain's codes, kept between its levels, are not another's,
+    and each level of a chain reads its own torso's φ^k."""
     torch.manual_seed(0)
-    net = man.QNetworks(obs_dim=4, nvec=(3, 5, 2), hidden=(8,))
-    s = torch.randn(6, 4)
+    net = man.QNetworks(obs_dim=obs_shape, nvec=(3, 5, 2), hidden=(8,))
+    s = torch.randn(6, *obs_shape) if len(obs_shape) == 1 else torch.randint(0, 256, (6, *obs_shape), dtype=torch.uint8)
     a, b = torch.randint(3, (6,)), torch.randint(3, (6,))
     b[b == a] = (a[b == a] + 1) % 3  # b differs from a in every row
     c = torch.randint(5, (6,))
     phi = net.encode(s)
-    calls = [(1, [a]), (1, [b]), (2, [a, c]), (2, [b, c]), (0, []), (2, [a, c])]
+    calls = [(1, [a]), (1, [b]), (2, [a, c]), (2, [b, c]), (0, []), (2, [a, c]), (0, []), (1, [b]), (2, [b, c])]
     for k, prefix in calls:
         torch.testing.assert_close(net.level(k, phi, prefix), net.level(k, net.encode(s), prefix))
     assert not torch.equal(net.level(1, phi, [a]), net.level(1, phi, [b]))  # the test can fail
+
+
+def test_a_network_whose_parameters_are_replaced_after_use_computes_with_them():
+    """The heads' cached views follow the parameters when other tensors replace them: here a load
+    that assigns the state's own tensors (a move to another device alike)."""
+    torch.manual_seed(0)
+    net = man.QNetworks(obs_dim=4, nvec=(3, 2), hidden=(8,))
+    s, a = torch.randn(5, 4), torch.randint(3, (5,))
+    before = net.level(1, net.encode(s), [a])
+    weights = dict(net.named_parameters())
+    net.load_state_dict({name: 2 * value if name in weights else value for name, value in net.state_dict().items()},
+                        assign=True)
+    reference = reference_of(net)
+    after = net.level(1, net.encode(s), [a])
+    torch.testing.assert_close(after, reference.level(1, reference.encode(s), [a]))
+    assert not torch.allclose(after, before)  # the test can fail
 
 
 def test_the_stacked_enriched_state_is_enrich_of_each_level_padded():
@@ -501,6 +520,26 @@ def test_hard_target_copy_holds_the_weights_of_the_last_copy():
         if i % 3 == 0:
             copied = params(agent)
         assert all(torch.equal(p, q) for p, q in zip(agent.q_target.parameters(), copied)), i
+
+
+def test_an_agent_that_loads_a_training_state_goes_on_as_one_made_from_it():
+    """Adam's moments and step count come from the state loaded, not from the agent's own past."""
+    config = man.Config(hidden=(8,), lr=1e-2, seed=3)
+    rng = np.random.default_rng(0)
+    batch = man.Batch(rng.normal(size=(16, 4)).astype(np.float32), rng.integers(3, size=(16, 2)),
+                      rng.normal(size=16).astype(np.float32), rng.normal(size=(16, 4)).astype(np.float32),
+                      np.zeros(16, dtype=np.float32))
+    trained, fresh = man.Agent(4, (3, 3), config), man.Agent(4, (3, 3), config)
+    for _ in range(2):
+        trained.update(batch)
+    state = copy.deepcopy(trained.training_state())
+    for _ in range(3):
+        trained.update(batch)  # moments and steps the state does not hold
+    for agent in (trained, fresh):
+        agent.load_training_state(copy.deepcopy(state))
+        for _ in range(2):
+            agent.update(batch)
+    assert all(torch.equal(p, q) for p, q in zip(trained.q_online.parameters(), fresh.q_online.parameters()))
 
 
 def test_loss_is_the_sum_over_heads_of_the_batch_mean():

@@ -230,7 +230,7 @@ def test_the_loop_takes_any_multidiscrete_start_and_refuses_other_spaces_in_one_
 @pytest.mark.parametrize("target", man.TARGETS)
 def test_the_agent_on_its_stacked_networks_computes_what_the_reference_networks_do(target, shared):
     """The agent runs the block's functions on QNetworks; the same functions on ReferenceQNetworks
-    with the same weights give the same outputs, targets, loss, gradient and update. (The masks
+    with the same weights give the same outputs, targets, loss, gradient and updates. (The masks
     are held by the hand-computed targets of test_deep.py.)"""
     nvec, gamma, tau, lr = (3, 4, 2), 0.9, 0.1, 1e-2
     agent = man.Agent(5, nvec, man.Config(target=target, hidden=(16, 8), lr=lr, gamma=gamma, tau=tau, seed=1,
@@ -255,14 +255,16 @@ def test_the_agent_on_its_stacked_networks_computes_what_the_reference_networks_
     reference_loss.backward()
     for mine, theirs in zip(agent.q_online.parameters(), stacked_like(agent.q_online, online, grad=True)):
         torch.testing.assert_close(mine.grad, theirs)
-    # one update: Adam on the loss, then the soft update of the target networks
+    # three updates (the agent's first makes Adam's state, the later ones step it itself): Adam on
+    # the loss, then the soft update of the target networks
     agent.optimizer.zero_grad()
-    online.zero_grad()
-    agent.update(batch)
-    optimizer = torch.optim.Adam(online.parameters(), lr=lr)
-    man.reference_loss(online, offline, s, a, r, s_next, d, gamma, target, "huber").backward()
-    optimizer.step()
-    man.update_target(offline, online, 1, tau)
+    optimizer = torch.optim.Adam(online.parameters(), lr=lr, foreach=False)  # the plain loop over tensors
+    for update in range(1, 4):
+        agent.update(batch)
+        online.zero_grad()
+        man.reference_loss(online, offline, s, a, r, s_next, d, gamma, target, "huber").backward()
+        optimizer.step()
+        man.update_target(offline, online, update, tau)
     for mine, theirs in ((agent.q_online, online), (agent.q_target, offline)):  # the weights, padding left out
         for a_, b_ in zip(reference_of(mine).parameters(), theirs.parameters()):
             torch.testing.assert_close(a_.detach(), b_.detach(), atol=1e-6, rtol=1e-5)
