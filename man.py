@@ -1178,6 +1178,13 @@ def check_flat_head(joint_actions, width, memory):
 ALGORITHM, RUN = "Algorithm", "Run"  # the panels of the options in man train --help
 
 
+def maze_steps(dims: int) -> int:
+    """The steps of ``man train maze --dims DIMS``: 60,000 up to 6-D and 30,000 more a dimension
+    past it (120,000 at 8-D, 180,000 at 10-D), from the steps at which MAN's greedy success crossed
+    0.9 (REPRODUCTION.md, *The maze at 8-D and 10-D*)."""
+    return 60_000 + 30_000 * max(dims - 6, 0)
+
+
 def setting(default, panel=ALGORITHM, at_least=None, at_most=None, above=None):
     """A :class:`Config` field: its default, the panel of its option, and its bounds (each width of
     a tuple within them), which :meth:`Config.validate` and the option's parser both check."""
@@ -1208,7 +1215,8 @@ class Config:
     """Reading of the MAN target: ``paper`` (Algorithm 1), ``code`` (the authors' code) or
     ``chain`` (Definition 3) (docs/agents.md)."""
     steps: int = setting(30_000, RUN, at_least=1)
-    """Environment steps (the maze: 60,000; its sparse reward and any other env: 30,000)."""
+    """Environment steps (the maze: 60,000 up to 6-D, 30,000 more a dimension past it; its sparse
+    reward and any other env: 30,000)."""
     hidden: tuple[int, ...] = setting((128, 128), at_least=1)
     """Hidden widths of each Q-network's head, comma-separated (Atari: 512, after the Nature CNN)."""
     shared_torso: bool = setting(False)
@@ -1271,11 +1279,11 @@ class Config:
     """``auto`` (cuda when available), ``cpu`` or ``cuda``."""
 
     @classmethod
-    def maze(cls, **overrides) -> "Config":
-        """The maze's settings (``man train maze``), chosen by a sweep (REPRODUCTION.md, *The maze
-        defaults*). Its observation belongs to the env: ``man train maze`` makes
-        ``MazeEnv(obs="relative")``."""
-        return cls(**{"gamma": 0.5, "steps": 60_000, **overrides})
+    def maze(cls, dims=6, **overrides) -> "Config":
+        """The settings of ``man train maze --dims DIMS``, chosen by a sweep (REPRODUCTION.md, *The
+        maze defaults*), with the budget of :func:`maze_steps`. Its observation belongs to the env:
+        ``man train maze`` makes ``MazeEnv(obs="relative")``."""
+        return cls(**{"gamma": 0.5, "steps": maze_steps(dims), **overrides})
 
     @classmethod
     def paper(cls, **overrides) -> "Config":

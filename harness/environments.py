@@ -23,8 +23,8 @@ from harness.errors import fail
 ENV_OPTIONS = {"maze": ("dims", "size", "max_steps", "obs", "reward", "max_moving"), "stack": (), "atari": ("game",)}
 ID_OPTIONS = ("bins",)  # the env options of any other gymnasium id
 DISCRETIZED = "man/Discretized-v0"  # a gymnasium id with a Box action, given --bins
-ENV_DEFAULTS = {envs.ENVS["maze"]: lambda kwargs: (man.Config.maze() if kwargs.get("reward", "distance") == "distance"
-                                                  else man.Config()),
+ENV_DEFAULTS = {envs.ENVS["maze"]: lambda kwargs: (man.Config.maze(kwargs["dims"])
+                                                  if kwargs.get("reward", "distance") == "distance" else man.Config()),
                 envs.ENVS["stack"]: lambda kwargs: man.Config.stack(),
                 envs.ENVS["atari"]: lambda kwargs: man.Config.atari(),
                 DISCRETIZED: lambda kwargs: man.Config.locomotion()}

@@ -92,3 +92,17 @@ def test_sb3_is_set_up_as_man_train_maze_runs():
                                                                                                       0.005)
     assert (settings["learning_starts"], settings["train_freq"], settings["gradient_steps"],
             settings["target_update_interval"]) == (1_000, 1, 1, 1)
+
+
+bins_spec = importlib.util.spec_from_file_location("bins", Path(__file__).resolve().parent.parent / "bench" / "bins.py")
+bins = importlib.util.module_from_spec(bins_spec)
+bins_spec.loader.exec_module(bins)
+
+
+def test_the_bins_bench_counts_the_stacked_heads_by_hand():
+    """HalfCheetah (26 observations, 6 joints) at 3 bins: every head padded to u^6's width 26 + 5·3
+    = 41, then 128, 128 and 3 outputs: 6·(41·128 + 128 + 128·128 + 128 + 128·3 + 3) parameters."""
+    row = bins.measure("HalfCheetahBulletEnv-v0", 3, "man", seconds=0.05)
+    assert (row["joint_actions"], row["enriched_width"]) == (729, 41)
+    assert row["stored_parameters"] == 6 * (41 * 128 + 128 + 128 * 128 + 128 + 128 * 3 + 3)
+    assert "more than" in bins.measure("HalfCheetahBulletEnv-v0", 21, "dqn", seconds=0.05)["note"]

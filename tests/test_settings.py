@@ -20,7 +20,9 @@ import typer
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import cli  # noqa: E402
+import envs  # noqa: E402
 import man  # noqa: E402
+from harness.environments import default_config  # noqa: E402
 from harness.settings import options_table  # noqa: E402
 
 OPTIONS_PAGE = Path(__file__).resolve().parent.parent / "docs" / "agents.md"  # the page with the table of options
@@ -141,3 +143,11 @@ def write_readme():
 
 if __name__ == "__main__":
     write_readme()
+
+
+@pytest.mark.parametrize("dims, steps", [(2, 60_000), (6, 60_000), (7, 90_000), (8, 120_000), (10, 180_000)])
+def test_the_maze_budget_grows_by_30k_a_dimension_past_six(dims, steps):
+    """60k up to 6-D, then 60k + 30k (N − 6); the sparse maze keeps the general 30k."""
+    kwargs = {"dims": dims, "reward": "distance"}
+    assert default_config(envs.ENVS["maze"], "default", kwargs).steps == steps
+    assert default_config(envs.ENVS["maze"], "default", {**kwargs, "reward": "sparse"}).steps == 30_000
