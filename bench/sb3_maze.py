@@ -46,9 +46,8 @@ def sb3_settings(steps: int) -> dict:
 
 def run_sb3(steps: int):
     """One SB3 run, in this process (the child of a round)."""
-    import gymnasium as gym
-    import numpy as np
     import torch
+    from speed import FlatActions  # bench/speed.py: this script's folder is first on the path
     from stable_baselines3 import DQN
     from stable_baselines3.common.callbacks import EvalCallback
 
@@ -56,16 +55,6 @@ def run_sb3(steps: int):
     import man
 
     torch.set_num_threads(1)
-
-    class FlatActions(gym.ActionWrapper):
-        def __init__(self, env):
-            super().__init__(env)
-            self.nvec = tuple(int(K) for K in env.action_space.nvec)
-            self.action_space = gym.spaces.Discrete(int(np.prod(self.nvec)))
-
-        def action(self, index):
-            return np.array(man.split_index(int(index), self.nvec))
-
     c = man.Config.maze(steps=steps)
     make = lambda: FlatActions(envs.MazeEnv(DIMS, obs="relative"))  # noqa: E731
     model = DQN("MlpPolicy", make(), **sb3_settings(steps))
