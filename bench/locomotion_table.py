@@ -1,10 +1,11 @@
 """The locomotion table (REPRODUCTION.md, *Beyond the paper: continuous control*): our runs'
 evaluation return at 100k, 300k and 500k steps, mean ± std over seeds, beside the published
-curves, their wall time and steps/s, and a figure per env of our curves over theirs.
+curves (5 bins a joint), their wall time and steps/s; a figure per env and bins of our curves
+over theirs, and a figure per env of the return at 100k and 300k against the bins.
 
     python bench/locomotion_table.py runs/loco-cheetah runs/loco-hopper --out docs/reproduction/locomotion
 
-Each argument is a 'man compare' folder; its finished runs are grouped by env and agent. Run
+Each argument is a 'man compare' folder; its finished runs are grouped by env, bins and agent. Run
 folders stay on the machine that ran them, so ``--out`` also keeps the record the table is
 drawn from: ``curves.csv`` (each group's mean and std at each step that all its runs reached)
 and ``runs.csv`` (each run's steps, wall time and steps/s). A group that none of the folders
@@ -32,14 +33,15 @@ from harness.runfolder import RunFolder  # noqa: E402
 
 PUBLISHED = ROOT / "docs" / "reproduction" / "locomotion" / "published.csv"
 AT = (100_000, 300_000, 500_000)
+PUBLISHED_BINS = 5  # the published curves' discretisation
 THEIRS = {"dqn": "DQN", "bdqn": "BDQN", "hgqn-r1-sum": "HGQN (rank 1)"}  # the published rows shown
 OURS = {"man": "MAN", "branch": "branch", "dqn": "DQN", "ddqn": "DDQN"}
 COLOURS = {"man": "tab:red", "branch": "tab:purple", "dqn": "tab:brown", "ddqn": "tab:pink"}  # the same in every figure
 
 
-def our_runs(folders: list[Path]) -> dict[tuple[str, str], list[dict]]:
-    """(env, agent) -> each finished run's evaluations ({step: return}), steps, wall time and steps/s."""
-    groups: dict[tuple[str, str], list[dict]] = {}
+def our_runs(folders: list[Path]) -> dict[tuple[str, int, str], list[dict]]:
+    """(env, bins, agent) -> each finished run's evaluations ({step: return}), steps, wall time and steps/s."""
+    groups: dict[tuple[str, int, str], list[dict]] = {}
     for folder in folders:
         for config_path in sorted(folder.glob("*/config.json")):
             run = RunFolder(config_path.parent)
@@ -48,7 +50,8 @@ def our_runs(folders: list[Path]) -> dict[tuple[str, str], list[dict]]:
                 continue
             config, summary = run.record(), run.read_summary()
             returns = {int(row["step"]): row["mean_return"] for row in run.read_evals()}
-            groups.setdefault((config["env_kwargs"].get("env", config["env"]), config["agent"]), []).append(
+            key = config["env_kwargs"]["env"], config["env_kwargs"]["bins"], config["agent"]
+            groups.setdefault(key, []).append(
                 {"name": run.path.name, "returns": returns, "steps": summary["steps"], "wall_s": summary["wall_s"],
                  "steps_per_s": summary["steps"] / summary["wall_s"]})
     return groups
@@ -64,18 +67,18 @@ def published() -> dict[tuple[str, str], dict[int, tuple[float, float]]]:
     return curves
 
 
-def kept(out: Path | None) -> dict[tuple[str, str], dict]:
-    """(env, agent) -> {"curve": {step: (mean, std)}, "runs": [...]} as written to ``out`` last time."""
+def kept(out: Path | None) -> dict[tuple[str, int, str], dict]:
+    """(env, bins, agent) -> {"curve": {step: (mean, std)}, "runs": [...]} as written to ``out`` last time."""
     if out is None or not (out / "curves.csv").exists():
         return {}
-    groups: dict[tuple[str, str], dict] = {}
+    groups: dict[tuple[str, int, str], dict] = {}
     with open(out / "curves.csv") as f:
         for row in csv.DictReader(f):
-            group = groups.setdefault((row["env"], row["agent"]), {"curve": {}, "runs": []})
+            group = groups.setdefault((row["env"], int(row["bins"]), row["agent"]), {"curve": {}, "runs": []})
             group["curve"][int(row["step"])] = (float(row["mean"]), float(row["std"]))
     with open(out / "runs.csv") as f:
         for row in csv.DictReader(f):
-            groups[row["env"], row["agent"]]["runs"].append(
+            groups[row["env"], int(row["bins"]), row["agent"]]["runs"].append(
                 {"name": row["run"], "steps": int(row["steps"]), "wall_s": float(row["wall_s"]),
                  "steps_per_s": float(row["steps_per_s"])})
     return groups
@@ -99,31 +102,32 @@ def band(ax, points: dict[int, tuple[float, float]], label: str, alpha: float, *
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("folders", nargs="*", type=Path, help="'man compare' folders (none: the record in --out alone)")
-    parser.add_argument("--out", type=Path, help="write table.csv and ENV.png here")
+    parser.add_argument("--out", type=Path, help="write table.csv and the figures here")
     args = parser.parse_args(argv)
     found, theirs = our_runs(args.folders), published()
     ours = {key: {"curve": curve(runs), "runs": runs} for key, runs in found.items()}
     for key, group in kept(args.out).items():
         if key not in ours:
-            print(f"{key[0]} {key[1]}: from {args.out}, {len(group['runs'])} runs (no folder holds them)")
+            print(f"{key[0]} {key[1]} bins {key[2]}: from {args.out}, {len(group['runs'])} runs (no folder holds them)")
             ours[key] = group
-    rows = []
     order = list(OURS)
-    for env in sorted({env for env, _ in ours}):
-        for agent in sorted((a for e, a in ours if e == env),
-                            key=lambda a: order.index(a) if a in order else len(order)):
-            points, runs = ours[env, agent]["curve"], ours[env, agent]["runs"]
-            rows.append({"env": env, "source": "ours", "agent": OURS.get(agent, agent), "seeds": len(runs),
-                         **{f"{n // 1000}k": f"{points[n][0]:.0f} ± {points[n][1]:.0f}" if n in points else ""
-                            for n in AT},
-                         "wall_s": " / ".join(f"{run['wall_s']:.0f}" for run in runs),
-                         "steps_per_s": " / ".join(f"{run['steps_per_s']:.0f}" for run in runs)})
+    ours = dict(sorted(ours.items(), key=lambda item: (item[0][:2], order.index(item[0][2]))))
+    rows = []
+    for env, bins in sorted({key[:2] for key in ours}):
+        for (e, b, agent), group in ours.items():
+            if (e, b) == (env, bins):
+                points, runs = group["curve"], group["runs"]
+                rows.append({"env": env, "bins": bins, "source": "ours", "agent": OURS[agent], "seeds": len(runs),
+                             **{f"{n // 1000}k": f"{points[n][0]:.0f} ± {points[n][1]:.0f}" if n in points else ""
+                                for n in AT},
+                             "wall_s": " / ".join(f"{run['wall_s']:.0f}" for run in runs),
+                             "steps_per_s": " / ".join(f"{run['steps_per_s']:.0f}" for run in runs)})
         for key, label in THEIRS.items():
-            if (env, key) in theirs:
-                rows.append({"env": env, "source": "published", "agent": label, "seeds": 9,
+            if bins == PUBLISHED_BINS and (env, key) in theirs:
+                rows.append({"env": env, "bins": bins, "source": "published", "agent": label, "seeds": 9,
                              **{f"{n // 1000}k": "{:.0f} ± {:.0f}".format(*theirs[env, key][n]) for n in AT},
                              "wall_s": "", "steps_per_s": ""})
-    columns = ["env", "source", "agent", "seeds", *(f"{n // 1000}k" for n in AT), "wall_s", "steps_per_s"]
+    columns = ["env", "bins", "source", "agent", "seeds", *(f"{n // 1000}k" for n in AT), "wall_s", "steps_per_s"]
     widths = {c: max(len(c), *(len(str(r[c])) for r in rows)) for c in columns}
     print("  ".join(c.ljust(widths[c]) for c in columns))
     for row in rows:
@@ -137,15 +141,15 @@ def main(argv=None) -> int:
         writer.writerows(rows)
     with open(args.out / "curves.csv", "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["env", "agent", "step", "mean", "std"])
-        for (env, agent), group in sorted(ours.items()):
-            writer.writerows([env, agent, step, round(m, 4), round(sd, 4)] for step,
+        writer.writerow(["env", "bins", "agent", "step", "mean", "std"])
+        for (env, bins, agent), group in sorted(ours.items()):
+            writer.writerows([env, bins, agent, step, round(m, 4), round(sd, 4)] for step,
                              (m, sd) in sorted(group["curve"].items()))
     with open(args.out / "runs.csv", "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["env", "agent", "run", "steps", "wall_s", "steps_per_s"])
-        for (env, agent), group in sorted(ours.items()):
-            writer.writerows([env, agent, run["name"], run["steps"], round(run["wall_s"], 1),
+        writer.writerow(["env", "bins", "agent", "run", "steps", "wall_s", "steps_per_s"])
+        for (env, bins, agent), group in sorted(ours.items()):
+            writer.writerows([env, bins, agent, run["name"], run["steps"], round(run["wall_s"], 1),
                               round(run["steps_per_s"], 1)]
                              for run in group["runs"])
     import matplotlib
@@ -153,26 +157,57 @@ def main(argv=None) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    for env in sorted({env for env, _ in ours}):
+    for env, bins in sorted({key[:2] for key in ours}):
         fig, ax = plt.subplots(figsize=(7, 4.5))
         for key, label in THEIRS.items():
-            if (env, key) in theirs:
+            if bins == PUBLISHED_BINS and (env, key) in theirs:
                 band(ax, theirs[env, key], f"published {label} (9 seeds)", linestyle="--", linewidth=1, alpha=0.08)
-        for (e, agent), group in sorted(ours.items()):
-            if e == env:
+        for (e, b, agent), group in ours.items():
+            if (e, b) == (env, bins):
                 seeds = len(group["runs"])
-                band(ax, group["curve"], f"ours {OURS.get(agent, agent)} ({seeds} seed{'s' if seeds > 1 else ''})",
-                     linewidth=2,
-                     alpha=0.2, color=COLOURS.get(agent))
-        reached = max(max(group["curve"], default=0) for (e, _), group in ours.items() if e == env)
+                band(ax, group["curve"], f"ours {OURS[agent]} ({seeds} seed{'s' if seeds > 1 else ''})",
+                     linewidth=2, alpha=0.2, color=COLOURS[agent])
+        reached = max(max(group["curve"], default=0) for key, group in ours.items() if key[:2] == (env, bins))
         ax.set_xlim(0, max(reached, 100_000) * 1.05)
         ax.set_xlabel("training steps")
         ax.set_ylabel("evaluation return (5,000 steps, ε 0.001)")
-        ax.set_title(f"{env}, --bins 5: mean ± std over seeds")
+        ax.set_title(f"{env}, --bins {bins}: mean ± std over seeds")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
         fig.tight_layout()
-        fig.savefig(args.out / f"{env.replace('BulletEnv-v0', '')}.png", dpi=120)
+        fig.savefig(args.out / f"{env.replace('BulletEnv-v0', '')}-{bins}bins.png", dpi=120)
+        plt.close(fig)
+    for env in sorted({key[0] for key in ours}):
+        fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+        for ax, step in zip(axes, AT[:2]):
+            for key, label in THEIRS.items():
+                if (env, key) in theirs:
+                    ax.errorbar([PUBLISHED_BINS * 0.93], [theirs[env, key][step][0]], [theirs[env, key][step][1]],
+                                fmt="x", capsize=3, color="grey", alpha=0.6)
+                    ax.annotate(f"published {label}", (PUBLISHED_BINS * 0.93, theirs[env, key][step][0]), fontsize=7,
+                                xytext=(-5, 0), textcoords="offset points", color="grey", ha="right")
+            for i, agent in enumerate(OURS):  # each agent a little to the right of the last, so the bars do not hide
+                at = {b: group["curve"][step] for (e, b, a), group in ours.items()
+                      if (e, a) == (env, agent) and step in group["curve"]}
+                if at:
+                    x = sorted(at)
+                    seeds = sorted({len(group["runs"]) for (e, b, a), group in ours.items()
+                                    if (e, a) == (env, agent) and b in at})
+                    ax.errorbar([b * 1.04 ** i for b in x], [at[b][0] for b in x], [at[b][1] for b in x], marker="o",
+                                capsize=3, color=COLOURS[agent],
+                                label=f"ours {OURS[agent]} ({'/'.join(map(str, seeds))} seeds)")
+            ax.set_xscale("log")
+            ax.set_xticks(sorted({key[1] for key in ours if key[0] == env} | {PUBLISHED_BINS}))
+            ax.get_xaxis().set_major_formatter(matplotlib.ticker.ScalarFormatter())
+            ax.minorticks_off()
+            ax.set_xlabel("bins a joint")
+            ax.set_title(f"at {step // 1000}k steps")
+            ax.grid(alpha=0.3)
+        axes[0].set_ylabel("evaluation return, mean ± std over seeds")
+        axes[0].legend(fontsize=8)
+        fig.suptitle(f"{env}: the return against the discretisation")
+        fig.tight_layout()
+        fig.savefig(args.out / f"{env.replace('BulletEnv-v0', '')}-bins.png", dpi=120)
         plt.close(fig)
     return 0
 

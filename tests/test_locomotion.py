@@ -234,24 +234,31 @@ def test_compare_and_plot_take_discretised_runs(tmp_path):
     table.__spec__.loader.exec_module(table)
     record = tmp_path / "record"
     record.mkdir()
-    (record / "curves.csv").write_text("env,agent,step,mean,std\nHopperBulletEnv-v0,man,100,-5.0,0.0\n"
-                                       "HopperBulletEnv-v0,dqn,100000,12.5,3.25\nHopperBulletEnv-v0,dqn,300000,40.0,2.0\n")
-    (record / "runs.csv").write_text("env,agent,run,steps,wall_s,steps_per_s\n"
-                                     "HopperBulletEnv-v0,man,old,200,1.0,200.0\n"
-                                     "HopperBulletEnv-v0,dqn,a,300000,1000.0,300.0\nHopperBulletEnv-v0,dqn,b,300000,1500.0,200.0\n")
+    (record / "curves.csv").write_text("env,bins,agent,step,mean,std\nHopperBulletEnv-v0,3,man,100,-5.0,0.0\n"
+                                       "HopperBulletEnv-v0,3,dqn,100000,12.5,3.25\nHopperBulletEnv-v0,3,dqn,300000,40.0,2.0\n"
+                                       "HopperBulletEnv-v0,5,man,100000,7.0,1.0\n")
+    (record / "runs.csv").write_text("env,bins,agent,run,steps,wall_s,steps_per_s\n"
+                                     "HopperBulletEnv-v0,3,man,old,200,1.0,200.0\n"
+                                     "HopperBulletEnv-v0,3,dqn,a,300000,1000.0,300.0\n"
+                                     "HopperBulletEnv-v0,3,dqn,b,300000,1500.0,200.0\n"
+                                     "HopperBulletEnv-v0,5,man,five,100000,500.0,200.0\n")
     assert table.main([str(out), "--out", str(record)]) == 0
-    curves = {(r["agent"], int(r["step"])): float(r["mean"]) for r in csv.DictReader(open(record / "curves.csv"))}
+    curves = {(r["agent"], int(r["step"])): float(r["mean"]) for r in csv.DictReader(open(record / "curves.csv"))
+              if r["bins"] == "3"}
     for agent in ("man", "branch"):
         rows_of_eval = csv.DictReader(open(out / f"HopperBulletEnv-v0-{agent}-s0" / "eval.csv"))
         evals = {int(r["step"]): float(r["mean_return"]) for r in rows_of_eval}
         assert {step: mean for (a, step), mean in curves.items() if a == agent} == pytest.approx(evals, abs=1e-4)
     assert curves["dqn", 100_000] == 12.5 and curves["dqn", 300_000] == 40.0
-    rows = {r["agent"]: r for r in csv.DictReader(open(record / "table.csv")) if r["source"] == "ours"}
-    assert (rows["DQN"]["seeds"], rows["DQN"]["100k"], rows["DQN"]["300k"],
-            rows["DQN"]["500k"]) == ("2", "12 ± 3", "40 ± 2", "")
-    assert rows["DQN"]["wall_s"] == "1000 / 1500" and rows["MAN"]["seeds"] == "1"
-    assert "old" not in (record / "runs.csv").read_text()
-    assert (record / "Hopper.png").is_file()
+    rows = {(r["bins"], r["agent"]): r for r in csv.DictReader(open(record / "table.csv")) if r["source"] == "ours"}
+    assert (rows["3", "DQN"]["seeds"], rows["3", "DQN"]["100k"], rows["3", "DQN"]["300k"],
+            rows["3", "DQN"]["500k"]) == ("2", "12 ± 3", "40 ± 2", "")
+    assert rows["3", "DQN"]["wall_s"] == "1000 / 1500" and rows["3", "MAN"]["seeds"] == "1"
+    # a group of other bins is another group: kept beside the folder's, not replaced by it
+    assert rows["5", "MAN"]["100k"] == "7 ± 1" and sorted(rows) == [("3", "DQN"), ("3", "MAN"), ("3", "branch"),
+                                                                      ("5", "MAN")]
+    assert "old" not in (record / "runs.csv").read_text() and "five" in (record / "runs.csv").read_text()
+    assert all((record / name).is_file() for name in ("Hopper-3bins.png", "Hopper-5bins.png", "Hopper-bins.png"))
     # a run's config.json, summary.json and eval.csv alone (what is committed of a run, without
     # its weights) give the table what its whole folder gives
     small = tmp_path / "small"
