@@ -118,8 +118,8 @@ def main(argv=None) -> int:
             if (e, b) == (env, bins):
                 points, runs = group["curve"], group["runs"]
                 rows.append({"env": env, "bins": bins, "source": "ours", "agent": OURS[agent], "seeds": len(runs),
-                             **{f"{n // 1000}k": f"{points[n][0]:.0f} ± {points[n][1]:.0f}" if n in points else ""
-                                for n in AT},
+                             **{f"{n // 1000}k": "" if n not in points else f"{points[n][0]:.0f}" + (
+                                 f" ± {points[n][1]:.0f}" if len(runs) > 1 else "") for n in AT},
                              "wall_s": " / ".join(f"{run['wall_s']:.0f}" for run in runs),
                              "steps_per_s": " / ".join(f"{run['steps_per_s']:.0f}" for run in runs)})
         for key, label in THEIRS.items():
@@ -180,26 +180,24 @@ def main(argv=None) -> int:
     for env in sorted({key[0] for key in ours}):
         fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
         for ax, step in zip(axes, AT[:2]):
-            for key, label in THEIRS.items():
+            for (key, label), marker in zip(THEIRS.items(), "vsD"):
                 if (env, key) in theirs:
                     ax.errorbar([PUBLISHED_BINS * 0.93], [theirs[env, key][step][0]], [theirs[env, key][step][1]],
-                                fmt="x", capsize=3, color="grey", alpha=0.6)
-                    ax.annotate(f"published {label}", (PUBLISHED_BINS * 0.93, theirs[env, key][step][0]), fontsize=7,
-                                xytext=(-5, 0), textcoords="offset points", color="grey", ha="right")
+                                fmt=marker, capsize=3, color="grey", alpha=0.7, label=f"published {label} (9 seeds)")
             for i, agent in enumerate(OURS):  # each agent a little to the right of the last, so the bars do not hide
                 at = {b: group["curve"][step] for (e, b, a), group in ours.items()
                       if (e, a) == (env, agent) and step in group["curve"]}
                 if at:
                     x = sorted(at)
-                    seeds = sorted({len(group["runs"]) for (e, b, a), group in ours.items()
-                                    if (e, a) == (env, agent) and b in at})
+                    seeds = ", ".join(str(len(ours[env, b, agent]["runs"])) for b in x)
                     ax.errorbar([b * 1.04 ** i for b in x], [at[b][0] for b in x], [at[b][1] for b in x], marker="o",
                                 capsize=3, color=COLOURS[agent],
-                                label=f"ours {OURS[agent]} ({'/'.join(map(str, seeds))} seeds)")
+                                label=f"ours {OURS[agent]} (seeds: {seeds})")
             ax.set_xscale("log")
             ax.set_xticks(sorted({key[1] for key in ours if key[0] == env} | {PUBLISHED_BINS}))
             ax.get_xaxis().set_major_formatter(matplotlib.ticker.ScalarFormatter())
             ax.minorticks_off()
+            ax.set_xlim(2.5, 26)
             ax.set_xlabel("bins a joint")
             ax.set_title(f"at {step // 1000}k steps")
             ax.grid(alpha=0.3)

@@ -254,8 +254,8 @@ def test_compare_and_plot_take_discretised_runs(tmp_path):
     assert (rows["3", "DQN"]["seeds"], rows["3", "DQN"]["100k"], rows["3", "DQN"]["300k"],
             rows["3", "DQN"]["500k"]) == ("2", "12 ± 3", "40 ± 2", "")
     assert rows["3", "DQN"]["wall_s"] == "1000 / 1500" and rows["3", "MAN"]["seeds"] == "1"
-    # a group of other bins is another group: kept beside the folder's, not replaced by it
-    assert rows["5", "MAN"]["100k"] == "7 ± 1" and sorted(rows) == [("3", "DQN"), ("3", "MAN"), ("3", "branch"),
+    # a group of other bins is another group, kept beside the folder's; one seed has no std
+    assert rows["5", "MAN"]["100k"] == "7" and sorted(rows) == [("3", "DQN"), ("3", "MAN"), ("3", "branch"),
                                                                       ("5", "MAN")]
     assert "old" not in (record / "runs.csv").read_text() and "five" in (record / "runs.csv").read_text()
     assert all((record / name).is_file() for name in ("Hopper-3bins.png", "Hopper-5bins.png", "Hopper-bins.png"))
