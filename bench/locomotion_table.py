@@ -184,7 +184,7 @@ def main(argv=None) -> int:
                 if (env, key) in theirs:
                     ax.errorbar([PUBLISHED_BINS * 0.93], [theirs[env, key][step][0]], [theirs[env, key][step][1]],
                                 fmt=marker, capsize=3, color="grey", alpha=0.7, label=f"published {label} (9 seeds)")
-            for i, agent in enumerate(OURS):  # each agent a little to the right of the last, so the bars do not hide
+            for i, agent in enumerate(OURS):  # each agent a little to the right of the last: no bar hides another
                 at = {b: group["curve"][step] for (e, b, a), group in ours.items()
                       if (e, a) == (env, agent) and step in group["curve"]}
                 if at:
