@@ -8,22 +8,24 @@ over theirs, and a figure per env of the return at 100k and 300k against the bin
 Each argument is a 'man compare' folder; its finished runs are grouped by env, bins and agent. Run
 folders stay on the machine that ran them, so ``--out`` also keeps the record the table is
 drawn from: ``curves.csv`` (each group's mean and std at each step that all its runs reached)
-and ``runs.csv`` (each run's steps, wall time and steps/s). A group that none of the folders
-holds is taken from that record: a table can grow one agent at a time, across machines. A
-group that a folder holds is recomputed from its runs, whatever the record says. The
-published rows are ``docs/reproduction/locomotion/published.csv`` (their source is named in
-``published.md`` beside it): mean and sample std over 9 seeds, evaluated as ours are (5,000
-steps at ε 0.001 after every 10k training steps). A step that a group's runs have not all
+and ``runs.csv`` (each run's steps, wall time, steps/s and return averaged over its evaluations).
+A group that none of the folders holds is taken from that record: a table can grow one agent at a
+time, across machines. A group that a folder holds is recomputed from its runs, whatever the
+record says. The published rows are ``docs/reproduction/locomotion/published.csv`` (their source
+is named in ``published.md`` beside it): mean and sample std over 9 seeds, evaluated as ours are
+(5,000 steps at ε 0.001 after every 10k training steps). A step that a group's runs have not all
 reached is left out of its row: a mean over fewer seeds than the others would not be comparable.
 The wall times and steps/s are each run's own (``summary.json``), one per seed. For dm_control's
-ladder of joints, ``joints.csv`` and ``joints.png`` give each agent's return at 300k, and MAN −
-branch, against the joints.
+ladder of joints, ``joints.csv`` and ``joints.png`` give each agent's return at 300k and over
+every evaluation, and MAN − branch of each, against the joints.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import math
+import statistics
 import sys
 from pathlib import Path
 
@@ -57,7 +59,8 @@ def our_runs(folders: list[Path]) -> dict[tuple[str, int, str], list[dict]]:
             joints = len(config["action_space"].split("[")[1].split("]")[0].split()) if "action_space" in config else ""
             groups.setdefault(key, []).append(
                 {"name": run.path.name, "returns": returns, "steps": summary["steps"], "wall_s": summary["wall_s"],
-                 "steps_per_s": summary["steps"] / summary["wall_s"], "joints": joints})
+                 "steps_per_s": summary["steps"] / summary["wall_s"], "joints": joints,
+                 "all_evals": statistics.mean(returns.values())})
     return groups
 
 
@@ -84,7 +87,8 @@ def kept(out: Path | None) -> dict[tuple[str, int, str], dict]:
         for row in csv.DictReader(f):
             groups[row["env"], int(row["bins"]), row["agent"]]["runs"].append(
                 {"name": row["run"], "steps": int(row["steps"]), "wall_s": float(row["wall_s"]),
-                 "steps_per_s": float(row["steps_per_s"]), "joints": row.get("joints", "")})
+                 "steps_per_s": float(row["steps_per_s"]), "joints": row.get("joints", ""),
+                 "all_evals": float(row.get("all_evals") or math.nan)})
     return groups
 
 
@@ -94,27 +98,30 @@ def file_name(env: str) -> str:
 
 
 def joints_table(ours: dict, out: Path, plt, step: int = 300_000):
-    """joints.csv and joints.png: per env (N joints, one bins) each agent's return at ``step``, mean ±
-    std over seeds, and MAN − branch, whose spread is sqrt(std_MAN² + std_branch²) (no std, and no
-    error bar, of one seed)."""
+    """joints.csv and joints.png: per env (N joints, one bins) each agent's return at ``step`` and its
+    return averaged over every evaluation ("all evals", as ``man compare`` prints it: steadier than one
+    evaluation), mean ± std over seeds, and MAN − branch of each, whose spread is sqrt(std_MAN² +
+    std_branch²) (no std, and no error bar, of one seed)."""
     envs = sorted({(int(group["runs"][0]["joints"]), e, b) for (e, b, _), group in ours.items()
                    if e.startswith("dm_control/") and group["runs"][0]["joints"] != ""})
     rows = []
     for joints, env, bins in envs:
-        at = {a: (group["curve"][step], len(group["runs"])) for (e, b, a), group in ours.items()
-              if (e, b) == (env, bins) and step in group["curve"]}
-        row = {"env": env, "bins": bins, "joints": joints,
-               **{f"{a}_{part}": "" for a in OURS for part in ("mean", "std", "seeds")}, "man_minus_branch": "",
-               "spread": ""}
-        for a, ((mean, std), seeds) in at.items():  # one seed: no std to give
-            row.update({f"{a}_mean": round(mean, 1), f"{a}_std": round(std, 1) if seeds > 1 else "",
-                        f"{a}_seeds": seeds})
-        if "man" in at and "branch" in at:
-            row["man_minus_branch"] = round(at["man"][0][0] - at["branch"][0][0], 1)
-            if at["man"][1] > 1 and at["branch"][1] > 1:
-                row["spread"] = round((at["man"][0][1] ** 2 + at["branch"][0][1] ** 2) ** 0.5, 1)
-        if at:
-            rows.append(row)
+        groups = {a: group for (e, b, a), group in ours.items() if (e, b) == (env, bins) and step in group["curve"]}
+        if not groups:
+            continue
+        seeds = {a: len(group["runs"]) for a, group in groups.items()}
+        figures = {"": {a: group["curve"][step] for a, group in groups.items()},
+                   "_all": {a: mean_std([run["all_evals"] for run in group["runs"]]) for a, group in groups.items()}}
+        row = {"env": env, "bins": bins, "joints": joints, **{f"{a}_seeds": seeds.get(a, "") for a in OURS}}
+        for suffix, at in figures.items():
+            for a in OURS:  # one seed: no std to give
+                row[f"{a}{suffix}_mean"] = round(at[a][0], 1) if a in at else ""
+                row[f"{a}{suffix}_std"] = round(at[a][1], 1) if seeds.get(a, 0) > 1 else ""
+            both = "man" in at and "branch" in at
+            row[f"man_minus_branch{suffix}"] = round(at["man"][0] - at["branch"][0], 1) if both else ""
+            row[f"spread{suffix}"] = (round((at["man"][1] ** 2 + at["branch"][1] ** 2) ** 0.5, 1)
+                                      if both and seeds["man"] > 1 and seeds["branch"] > 1 else "")
+        rows.append(row)
     if not rows:
         return
     with open(out / "joints.csv", "w", newline="") as f:
@@ -128,10 +135,12 @@ def joints_table(ours: dict, out: Path, plt, step: int = 300_000):
         if points:
             x, y, e = zip(*points)
             left.errorbar(x, y, e, marker="o", capsize=3, color=COLOURS[agent], label=f"ours {OURS[agent]}")
-    points = [(r["joints"], r["man_minus_branch"], r["spread"] or 0) for r in rows if r["man_minus_branch"] != ""]
-    if points:
-        x, y, e = zip(*points)
-        right.errorbar(x, y, e, marker="o", capsize=3, color=COLOURS["man"])
+    for i, (suffix, label, fill) in enumerate((("", f"at {step // 1000}k", None), ("_all", "all evals", "white"))):
+        points = [(r["joints"] * 1.04 ** i, r[f"man_minus_branch{suffix}"], r[f"spread{suffix}"] or 0)
+                  for r in rows if r[f"man_minus_branch{suffix}"] != ""]
+        if points:
+            x, y, e = zip(*points)
+            right.errorbar(x, y, e, marker="o", capsize=3, color=COLOURS["man"], markerfacecolor=fill, label=label)
     right.axhline(0, color="grey", linewidth=1)
     for ax, title in ((left, f"evaluation return at {step // 1000}k steps"), (right, "MAN − branch")):
         ax.set_xscale("log")
@@ -143,6 +152,7 @@ def joints_table(ours: dict, out: Path, plt, step: int = 300_000):
         ax.set_title(title)
         ax.grid(alpha=0.3)
     left.legend(fontsize=8)
+    right.legend(fontsize=8)
     fig.suptitle("dm_control, 3 bins a joint: mean ± std over seeds against the joints")
     fig.tight_layout()
     fig.savefig(out / "joints.png", dpi=120)
@@ -212,10 +222,10 @@ def main(argv=None) -> int:
                              (m, sd) in sorted(group["curve"].items()))
     with open(args.out / "runs.csv", "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["env", "bins", "agent", "run", "steps", "wall_s", "steps_per_s", "joints"])
+        writer.writerow(["env", "bins", "agent", "run", "steps", "wall_s", "steps_per_s", "joints", "all_evals"])
         for (env, bins, agent), group in sorted(ours.items()):
             writer.writerows([env, bins, agent, run["name"], run["steps"], round(run["wall_s"], 1),
-                              round(run["steps_per_s"], 1), run["joints"]]
+                              round(run["steps_per_s"], 1), run["joints"], round(run["all_evals"], 4)]
                              for run in group["runs"])
     import matplotlib
 

@@ -120,7 +120,9 @@ table_spec.loader.exec_module(locomotion_table)
 
 def test_the_joints_table_gives_man_less_branch_and_no_spread_of_one_seed(tmp_path):
     """At 300k: walker (6 joints) MAN 900 ± 30 and branch 860 ± 40 over 3 seeds, so +40 with a spread
-    of sqrt(30² + 40²) = 50; quadruped (12) one seed each, 254 and 236: +18 and no spread."""
+    of sqrt(30² + 40²) = 50; quadruped (12) one seed each, 254 and 236: +18 and no spread. Over every
+    evaluation, the runs' own averages: walker MAN 500, 600, 700 (600 ± 100), branch 540, 560, 580
+    (560 ± 20), so +40 with a spread of sqrt(100² + 20²) = 102.0; quadruped 190 and 120: +70."""
     import csv
 
     import matplotlib
@@ -128,17 +130,20 @@ def test_the_joints_table_gives_man_less_branch_and_no_spread_of_one_seed(tmp_pa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    def group(mean, std, joints, seeds):
-        return {"curve": {100_000: (0.0, 0.0), 300_000: (mean, std)}, "runs": [{"joints": joints}] * seeds}
+    def group(mean, std, joints, all_evals):
+        return {"curve": {100_000: (0.0, 0.0), 300_000: (mean, std)},
+                "runs": [{"joints": joints, "all_evals": x} for x in all_evals]}
 
-    ours = {("dm_control/walker-walk-v0", 3, "man"): group(900.0, 30.0, 6, 3),
-            ("dm_control/walker-walk-v0", 3, "branch"): group(860.0, 40.0, 6, 3),
-            ("dm_control/quadruped-walk-v0", 3, "man"): group(254.0, 0.0, 12, 1),
-            ("dm_control/quadruped-walk-v0", 3, "branch"): group(236.0, 0.0, 12, 1),
-            ("HopperBulletEnv-v0", 5, "man"): group(995.0, 644.0, 3, 3)}  # not dm_control's ladder
+    ours = {("dm_control/walker-walk-v0", 3, "man"): group(900.0, 30.0, 6, [500.0, 600.0, 700.0]),
+            ("dm_control/walker-walk-v0", 3, "branch"): group(860.0, 40.0, 6, [540.0, 560.0, 580.0]),
+            ("dm_control/quadruped-walk-v0", 3, "man"): group(254.0, 0.0, 12, [190.0]),
+            ("dm_control/quadruped-walk-v0", 3, "branch"): group(236.0, 0.0, 12, [120.0]),
+            ("HopperBulletEnv-v0", 5, "man"): group(995.0, 644.0, 3, [1.0, 2.0, 3.0])}  # not dm_control's ladder
     locomotion_table.joints_table(ours, tmp_path, plt)
     with open(tmp_path / "joints.csv") as f:
         rows = list(csv.DictReader(f))
     assert [(r["joints"], r["man_mean"], r["man_std"], r["man_minus_branch"], r["spread"]) for r in rows] == [
         ("6", "900.0", "30.0", "40.0", "50.0"), ("12", "254.0", "", "18.0", "")]
+    assert [(r["man_all_mean"], r["man_all_std"], r["branch_all_mean"], r["man_minus_branch_all"], r["spread_all"])
+            for r in rows] == [("600.0", "100.0", "560.0", "40.0", "102.0"), ("190.0", "", "120.0", "70.0", "")]
     assert (tmp_path / "joints.png").exists()

@@ -249,6 +249,8 @@ def test_compare_and_plot_take_discretised_runs(tmp_path):
         rows_of_eval = csv.DictReader(open(out / f"HopperBulletEnv-v0-{agent}-s0" / "eval.csv"))
         evals = {int(r["step"]): float(r["mean_return"]) for r in rows_of_eval}
         assert {step: mean for (a, step), mean in curves.items() if a == agent} == pytest.approx(evals, abs=1e-4)
+        run, = (r for r in csv.DictReader(open(record / "runs.csv")) if r["run"] == f"HopperBulletEnv-v0-{agent}-s0")
+        assert float(run["all_evals"]) == pytest.approx(sum(evals.values()) / len(evals), abs=1e-4)
     assert curves["dqn", 100_000] == 12.5 and curves["dqn", 300_000] == 40.0
     rows = {(r["bins"], r["agent"]): r for r in csv.DictReader(open(record / "table.csv")) if r["source"] == "ours"}
     assert (rows["3", "DQN"]["seeds"], rows["3", "DQN"]["100k"], rows["3", "DQN"]["300k"],
