@@ -38,6 +38,7 @@ import itertools
 import platform
 from pathlib import Path
 
+import click
 import gymnasium as gym
 import torch
 import typer
@@ -323,11 +324,13 @@ def once_each(values: list, option: str) -> list:
     return unique
 
 
-def sweep_options(sweeps: list[str]) -> dict[str, list[str]]:
-    """``["gamma=0.5,0.99", "obs=paper,relative"]`` -> ``{"gamma": ["0.5", "0.99"], ...}``: the
-    'man train' options of ``man compare --sweep`` and their values, as typed."""
+def sweep_options(sweeps: list[str]) -> dict[str, list[tuple[str, list[str]]]]:
+    """``["gamma=0.5,0.99", "shared_torso=no,yes"]`` -> ``{"gamma": [("0.5", ["--gamma", "0.5"]), ...],
+    "shared_torso": [("false", []), ("true", ["--shared-torso"])]}``: the 'man train' options of
+    ``man compare --sweep``, each value as typed (a flag's as true or false) with the arguments that
+    give it."""
     command = typer.main.get_command(app).commands["train"]
-    options = {param.name for param in command.params if param.param_type_name == "option"}
+    options = {param.name: param for param in command.params if param.param_type_name == "option"}
     swept = {}
     for text in sweeps:
         name, _, values = text.partition("=")
@@ -336,7 +339,15 @@ def sweep_options(sweeps: list[str]) -> dict[str, list[str]]:
             fail(f"--sweep {text!r}: give OPTION=V1,V2,... with OPTION a 'man train' option (e.g. gamma=0.5,0.99)")
         if name in COMPARE_OWNS or name in swept:
             fail(f"--sweep {text!r}: {name} is set by man compare's own options or another --sweep")
-        swept[name] = once_each([value.strip() for value in values.split(",")], f"--sweep {name}")
+        option, values = f"--{name.replace('_', '-')}", [value.strip() for value in values.split(",")]
+        flag = options[name].is_flag  # true: the flag given; false: not
+        if flag:
+            try:
+                values = [str(click.BOOL.convert(value, None, None)).lower() for value in values]
+            except ClickException:
+                fail(f"--sweep {text!r}: {name} is a flag, its values true or false")
+        swept[name] = [(value, ([option] if value == "true" else []) if flag else [option, value])
+                       for value in once_each(values, f"--sweep {name}")]
     return swept
 
 
@@ -380,7 +391,8 @@ def compare(
     steps: int = typer.Option(None, min=1, help=f"{help_of('steps')} Of every run (default: the env's)."),
     sweep: list[str] = typer.Option(
         None, metavar="OPTION=V1,V2",
-        help="Run every value of this 'man train' option, e.g. gamma=0.5,0.99 (repeatable: every combination)."),
+        help="Run every value of this 'man train' option, e.g. gamma=0.5,0.99 or shared_torso=false,true "
+             "(repeatable: every combination)."),
     jobs: int = typer.Option(os.cpu_count() or 1, min=1, help="Runs at once, one process each (default: the cores)."),
     out: Path = typer.Option(None, help="Folder of the runs, figures and summary (default: runs/compare-ENV)."),
     force: bool = typer.Option(False, "--force", help="Run again the runs that --out already holds."),
@@ -401,7 +413,8 @@ def compare(
     runs in --out are reused, so the same command resumes an interrupted comparison.
     """
     extra = list(ctx.args)
-    owned = [arg for arg in extra if arg.startswith("--") and arg[2:].split("=")[0].replace("-", "_") in COMPARE_OWNS]
+    given = {arg[2:].split("=")[0].replace("-", "_"): arg for arg in extra if arg.startswith("--")}  # name: as typed
+    owned = [arg for name, arg in given.items() if name in COMPARE_OWNS]
     if owned:
         fail(f"{owned[0]} is not a 'man train' option here: compare sets it for each run")
     agent_list = comma_list(agents, str, "--agents")
@@ -419,6 +432,9 @@ def compare(
     if game_list is not None and env != "atari":
         fail("--game only applies to 'man compare atari'")
     swept = sweep_options(sweep or [])
+    twice = [arg for name, arg in given.items() if name in swept]  # it would set every run alike
+    if twice:
+        fail(f"{twice[0]} is swept by --sweep: give it there alone")
     out = out or Path("runs") / f"compare-{env}"
     # every pairing; the target readings are MAN's only
     grid = [(d, g, a, t, rate, values, s)
@@ -431,13 +447,13 @@ def compare(
         parts = [env.replace("/", "_").replace(":", "_"), *([f"{d}d"] if d is not None else []),
                  *([g] if g is not None else []), a, *([t] if t is not None else []),
                  *([f"lr{rate:g}"] if rate is not None else []),
-                 *(f"{name.replace('_', '')}{value}" for name, value in zip(swept, values)), f"s{s}"]
+                 *(f"{name.replace('_', '')}{value}" for name, (value, _) in zip(swept, values)), f"s{s}"]
         name = "-".join(parts)
         args = [env, "--agent", a, "--seed", str(s), "--out", str(out / name), "--force", "--quiet",
                 *(["--dims", str(d)] if d is not None else []), *(["--game", g] if g is not None else []),
                 *(["--target", t] if t is not None else []), *(["--lr", repr(rate)] if rate is not None else []),
                 *(["--steps", str(steps)] if steps is not None else []),
-                *(arg for name, value in zip(swept, values) for arg in (f"--{name.replace('_', '-')}", value)), *extra]
+                *(arg for _, given in values for arg in given), *extra]
         jobs_all.append(make_job(name, out / name, args, cost=(d or 1) * (1.5 if a in ("man", "branch") else 1)))
     unfinished = jobs_all if force else [job for job in jobs_all if not finished_run(job)]
     # a cluster's nodes: one run each at least

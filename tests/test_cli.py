@@ -575,11 +575,16 @@ def test_plot_tables_keep_their_numbers_whole_at_80_columns_and_one_point_curves
     (["maze", "--sweep", "seed=1,2"], "set by man compare's own options"),
     (["maze", "--sweep", "gamma=0.5", "--sweep", "gamma=0.9"], "set by man compare's own options or another --sweep"),
     (["maze", "--sweep", "gamma=0.5,fast"], "Invalid value for '--gamma'"),
+    # given beside its sweep, the option would set every run alike, each named for a value it lacks
+    (["maze", "--sweep", "gamma=0,0.5", "--gamma", "0.9"], "--gamma is swept by --sweep"),
+    (["maze", "--sweep", "gamma=0,0.5", "--gamma=0.9"], "--gamma=0.9 is swept by --sweep"),
+    (["maze", "--sweep", "shared_torso=false,true", "--shared-torso"], "--shared-torso is swept by --sweep"),
+    (["maze", "--sweep", "shared_torso=true,maybe"], "shared_torso is a flag, its values true or false"),
     (["maze", "--hidden", "0"], "every width must be at least 1"),
     (["maze", "--sweep", "tau=0.5,0"], "tau must be in (0, 1], not 0.0"),
 ])
 def test_compare_refuses_bad_options(tmp_path, args, message):
-    result = man_("compare", *args, "--out", tmp_path / "c")
+    result = man_("compare", *args, "--seeds", 1, "--steps", 20, "--out", tmp_path / "c")  # short, if not refused
     assert result.exit_code == 2 and message in result.output, result.output
     assert result.output.count("--help") <= 1  # one hint, not two
     assert not (tmp_path / "c").exists()
@@ -611,6 +616,16 @@ def test_compare_sweep_runs_every_combination(tmp_path):
         for obs in ("paper", "relative"):
             config = json.loads((out / f"maze-man-gamma{gamma}-obs{obs}-s0" / "config.json").read_text())
             assert (config["gamma"], config["env_kwargs"]["obs"]) == (float(gamma), obs)
+
+
+def test_compare_sweeps_a_flag_given_and_not(tmp_path):
+    out = tmp_path / "c"
+    result = man_("compare", "maze", "--agents", "man", "--seeds", 1, "--sweep", "shared-torso=yes,0", "--out", out,
+                  "--steps", 50, "--eval-episodes", 1, "--learning-starts", 10, "--hidden", 8)
+    assert result.exit_code == 0, result.output
+    for value, shared in (("true", True), ("false", False)):
+        config = json.loads((out / f"maze-man-sharedtorso{value}-s0" / "config.json").read_text())
+        assert config["shared_torso"] is shared
 
 
 @pytest.mark.parametrize("args, option", [(["--hidden", "0"], "'--hidden'"), (["--hidden", "8,x"], "'--hidden'"),
