@@ -453,7 +453,7 @@ def compare(
                 *(["--dims", str(d)] if d is not None else []), *(["--game", g] if g is not None else []),
                 *(["--target", t] if t is not None else []), *(["--lr", repr(rate)] if rate is not None else []),
                 *(["--steps", str(steps)] if steps is not None else []),
-                *(arg for _, given in values for arg in given), *extra]
+                *(arg for _, value_args in values for arg in value_args), *extra]
         jobs_all.append(make_job(name, out / name, args, cost=(d or 1) * (1.5 if a in ("man", "branch") else 1)))
     unfinished = jobs_all if force else [job for job in jobs_all if not finished_run(job)]
     # a cluster's nodes: one run each at least
