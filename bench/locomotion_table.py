@@ -17,7 +17,8 @@ is named in ``published.md`` beside it): mean and sample std over 9 seeds, evalu
 reached is left out of its row: a mean over fewer seeds than the others would not be comparable.
 The wall times and steps/s are each run's own (``summary.json``), one per seed. For dm_control's
 ladder of joints, ``joints.csv`` and ``joints.png`` give each agent's return at 300k and over
-every evaluation, and MAN − branch of each, against the joints.
+every evaluation, and MAN − branch of each, against the joints. A MAN run on one shared first
+layer (``--shared-torso``) is a group of its own, "MAN, shared torso": a control, not MAN.
 """
 
 from __future__ import annotations
@@ -39,8 +40,9 @@ PUBLISHED = ROOT / "docs" / "reproduction" / "locomotion" / "published.csv"
 AT = (100_000, 300_000, 500_000)
 PUBLISHED_BINS = 5  # the published curves' discretisation
 THEIRS = {"dqn": "DQN", "bdqn": "BDQN", "hgqn-r1-sum": "HGQN (rank 1)"}  # the published rows shown
-OURS = {"man": "MAN", "branch": "branch", "dqn": "DQN", "ddqn": "DDQN"}
-COLOURS = {"man": "tab:red", "branch": "tab:purple", "dqn": "tab:brown", "ddqn": "tab:pink"}  # the same in every figure
+OURS = {"man": "MAN", "branch": "branch", "dqn": "DQN", "ddqn": "DDQN", "man_shared_torso": "MAN, shared torso"}
+COLOURS = {"man": "tab:red", "branch": "tab:purple", "dqn": "tab:brown", "ddqn": "tab:pink",
+           "man_shared_torso": "tab:orange"}  # the same in every figure
 
 
 def our_runs(folders: list[Path]) -> dict[tuple[str, int, str], list[dict]]:
@@ -54,7 +56,9 @@ def our_runs(folders: list[Path]) -> dict[tuple[str, int, str], list[dict]]:
                 continue
             config, summary = run.record(), run.read_summary()
             returns = {int(row["step"]): row["mean_return"] for row in run.read_evals()}
-            key = config["env_kwargs"]["env"], config["env_kwargs"]["bins"], config["agent"]
+            # MAN on branch's one shared first layer is a control of its own, never averaged into MAN
+            agent = "man_shared_torso" if config["agent"] == "man" and config.get("shared_torso") else config["agent"]
+            key = config["env_kwargs"]["env"], config["env_kwargs"]["bins"], agent
             # the joints: the entries of the discretised action space, MultiDiscrete([K K ... K])
             joints = len(config["action_space"].split("[")[1].split("]")[0].split()) if "action_space" in config else ""
             groups.setdefault(key, []).append(
@@ -142,7 +146,7 @@ def joints_table(ours: dict, out: Path, plt, step: int = 300_000):
             x, y, e = zip(*points)
             right.errorbar(x, y, e, marker="o", capsize=3, color=COLOURS["man"], markerfacecolor=fill, label=label)
     right.axhline(0, color="grey", linewidth=1)
-    seeds = [min(r[f"{a}_seeds"] for a in OURS if r[f"{a}_seeds"] != "") for r in rows]
+    seeds = [min(r[f"{a}_seeds"] for a in ("man", "branch") if r[f"{a}_seeds"] != "") for r in rows]  # not a control's
     names = [file_name(r["env"]).replace("-", "\n") for r in rows]  # domain over task: dog, stand
     ticks = [f"{r['joints']}\n{name}\n{n} seed{'s' * (n > 1)}" for r, name, n in zip(rows, names, seeds)]
     for ax, title in ((left, f"evaluation return at {step // 1000}k steps"), (right, "MAN − branch")):

@@ -331,6 +331,9 @@ MUTANTS = [
     mutant("runs-all-evals-last", "bench/locomotion_table.py's runs.csv gives a run's last evaluation as its average "
            "over every evaluation", "bench/locomotion_table.py", '"all_evals": statistics.mean(returns.values())',
            '"all_evals": returns[max(returns)]', f"{LOCOMOTION}::test_compare_and_plot_take_discretised_runs"),
+    mutant("table-control-into-man", "bench/locomotion_table.py averages MAN's shared-torso control into MAN",
+           "bench/locomotion_table.py", 'config["agent"] == "man" and config.get("shared_torso")', "False",
+           "tests/test_bench.py::test_a_shared_torso_man_run_is_a_group_of_its_own"),
     mutant("joints-other-envs", "the joints table takes envs beyond dm_control's ladder", "bench/locomotion_table.py",
            "if e.startswith(\"dm_control/\") and group", "if group", JOINTS),
     mutant("networks-not-checked", "networks too large for the machine are allocated anyway", "man.py",
@@ -705,7 +708,7 @@ MUTANTS = [
            "bench/locomotion_table.py", "            ours[key] = group\n", "            pass\n",
            f"{LOCOMOTION}::test_compare_and_plot_take_discretised_runs"),
     mutant("table-bins-ignored", "bench/locomotion_table.py groups the runs of every discretisation as one",
-           "bench/locomotion_table.py", 'config["env_kwargs"]["bins"], config["agent"]', '5, config["agent"]',
+           "bench/locomotion_table.py", 'config["env_kwargs"]["bins"], agent', '5, agent',
            f"{LOCOMOTION}::test_compare_and_plot_take_discretised_runs"),
     mutant("compare-reuses-changed-run", "man compare reuses a finished run whose settings differ from its own",
            "harness/jobs.py", "    changed = changed_setting(record, job)\n    if changed is not None:",

@@ -118,6 +118,24 @@ locomotion_table = importlib.util.module_from_spec(table_spec)
 table_spec.loader.exec_module(locomotion_table)
 
 
+def test_a_shared_torso_man_run_is_a_group_of_its_own(tmp_path):
+    """Two MAN runs of dog-stand, one with --shared-torso, in one folder: two groups of one run each,
+    each with its own average over its evaluations (20 and 40; averaged together they would be 30)."""
+    import json
+
+    for name, shared, returns in (("man", False, (10, 30)), ("man-torso", True, (30, 50))):
+        run = tmp_path / name
+        run.mkdir()
+        (run / "config.json").write_text(json.dumps({
+            "env_kwargs": {"env": "dm_control/dog-stand-v0", "bins": 3}, "agent": "man", "shared_torso": shared,
+            "action_space": "MultiDiscrete([3 3 3])"}))
+        (run / "summary.json").write_text(json.dumps({"steps": 20_000, "wall_s": 100.0}))
+        (run / "eval.csv").write_text("step,mean_return\n10000,%d\n20000,%d\n" % returns)
+    groups = locomotion_table.our_runs([tmp_path])
+    assert {agent: [(run["all_evals"], run["joints"]) for run in runs] for (_, _, agent), runs in groups.items()} == {
+        "man": [(20, 3)], "man_shared_torso": [(40, 3)]}
+
+
 def test_the_joints_table_gives_man_less_branch_and_no_spread_of_one_seed(tmp_path):
     """At 300k: walker (6 joints) MAN 900 ± 30 and branch 860 ± 40 over 3 seeds, so +40 with a spread
     of sqrt(30² + 40²) = 50; quadruped (12) one seed each, 254 and 236: +18 and no spread. Over every
