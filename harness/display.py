@@ -96,6 +96,8 @@ class Monitor:
         self.metrics, self.evals = csv.writer(self.metrics_file), csv.writer(self.eval_file)
         self.metrics.writerows([["step", "episode", "return", "length", "success", *names], *self.metric_rows])
         self.evals.writerows([["step", "mean_return", "success_rate", "episodes", *self.means], *self.eval_rows])
+        self.metrics_file.flush()  # a resumed part's rows on disk at once
+        self.eval_file.flush()
         self.recent = deque(((e.return_, e.success) for e in self.episodes), maxlen=100)
         # the best evaluation so far and a copy of its weights, which best.pt holds; a resumed
         # run takes both from its checkpoint, so best.pt never holds weights of dropped rows

@@ -331,6 +331,10 @@ MUTANTS = [
     mutant("runs-all-evals-last", "bench/locomotion_table.py's runs.csv gives a run's last evaluation as its average "
            "over every evaluation", "bench/locomotion_table.py", '"all_evals": statistics.mean(returns.values())',
            '"all_evals": returns[max(returns)]', f"{LOCOMOTION}::test_compare_and_plot_take_discretised_runs"),
+    mutant("resumed-rows-unflushed", "a resumed run's eval.csv stays empty on disk until its next evaluation",
+           "harness/display.py", "        self.metrics_file.flush()  # a resumed part's rows on disk at once\n"
+           "        self.eval_file.flush()\n", "",
+           f"{RESUME}::test_a_resumed_part_s_files_hold_the_checkpoint_s_rows_before_its_first_new_row"),
     mutant("table-control-into-man", "bench/locomotion_table.py averages MAN's shared-torso control into MAN",
            "bench/locomotion_table.py", 'config["agent"] == "man" and config.get("shared_torso")', "False",
            "tests/test_bench.py::test_a_shared_torso_man_run_is_a_group_of_its_own"),

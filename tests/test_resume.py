@@ -226,6 +226,20 @@ def test_metrics_csv_grows_row_by_row_before_any_checkpoint(tmp_path):
     assert not (out / "checkpoint.pt").exists()
 
 
+def test_a_resumed_part_s_files_hold_the_checkpoint_s_rows_before_its_first_new_row(tmp_path):
+    """A resumed run rewrites metrics.csv and eval.csv from its checkpoint's rows: on disk at once,
+    not when the next evaluation flushes them (until then, `tail eval.csv` showed an empty file,
+    and a run killed before it left one)."""
+    import harness.display
+
+    trainer = man.Trainer(envs.MazeEnv(2), man.Config(hidden=(8,)))
+    rows = ([[30, 1, -2.5, 30, 0]], [[100, 4.0, 0.5, 10]])  # an episode's, an evaluation's
+    monitor = harness.display.Monitor(tmp_path, trainer, None, None, rows=rows)
+    assert (tmp_path / "metrics.csv").read_text().splitlines()[1:] == ["30,1,-2.5,30,0"]
+    assert (tmp_path / "eval.csv").read_text().splitlines()[1:] == ["100,4.0,0.5,10"]
+    monitor.close()
+
+
 def test_a_reader_of_stdout_that_goes_away_costs_no_file(tmp_path):
     """``man train maze | head -1``: the pipe closes before the run prints anything."""
     out = tmp_path / "run"
