@@ -382,8 +382,8 @@ def compare(
     agents: str = typer.Option("man,dqn,ddqn", help=f"Agents, comma-separated: {', '.join(man.AGENTS)}."),
     targets: str = typer.Option(
         None,
-        help=f"MAN's target readings, comma-separated: {', '.join(man.TARGETS)} (default: paper); the other agents "
-             "have one."),
+        help=f"MAN's targets, comma-separated: {', '.join(man.CHOICES['target'])} (default: paper); the other "
+             "agents have one."),
     seeds: int = typer.Option(3, min=1, help="Seeds 0..N-1 of every pairing."),
     dims: str = typer.Option(None, help="Maze dimensions, comma-separated (maze only)."),
     game: str = typer.Option(None, help="Atari games, comma-separated (atari only)."),
@@ -423,8 +423,8 @@ def compare(
             fail(f"--agents: unknown agent {name!r}; choose from {', '.join(man.AGENTS)}")
     target_list = comma_list(targets, str, "--targets")
     for name in target_list or ():
-        if name not in man.TARGETS:
-            fail(f"--targets: unknown target {name!r}; choose from {', '.join(man.TARGETS)}")
+        if name not in man.CHOICES["target"]:
+            fail(f"--targets: unknown target {name!r}; choose from {', '.join(man.CHOICES['target'])}")
     dims_list, game_list, lr_list = comma_list(dims, int,
                                                "--dims"), comma_list(game, str, "--game"), comma_list(lr, float, "--lr")
     if dims_list is not None and env != "maze":

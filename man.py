@@ -274,8 +274,8 @@ def reference_targets(q_online, q_target, s, a, r, s_next, terminated, gamma, ta
     """The targets y^k of every level, (B, n), by a reading of Eq. (7) or by a baseline's rule: paper
     (Algorithm 1: u^j_{t+1} carries the greedy chain at s_{t+1}); code (the authors' code: u^j_{t+1} =
     (s_{t+1}, a^{1:j-1}_t), the transition's own); chain (Definition 3 within the step, Eq. (6) across
-    it); dqn and ddqn (one flat head over the joint actions); branch (heads that see φ(s) alone, whose
-    greedy chain is each head's own argmax). Each value is Double DQN's: online selects, target evaluates."""
+    it); dqn and ddqn (one flat head over the joint actions); branch (the mean of the greedy chain's values,
+    on φ(s)-only heads each head's argmax). Each value is Double DQN's: online selects, target evaluates."""
     if target == "paper":
         return reference_man_target(q_online, q_target, r, s_next, terminated, gamma)
     if target == "branch":
@@ -434,7 +434,9 @@ AGENTS = ("man", "dqn", "ddqn", "branch")
 LOSSES = ("huber", "mse")
 EXPLORATIONS = ("sub", "joint")
 NETWORKS = ("stacked", "reference")
-CHOICES = {"agent": AGENTS, "target": TARGETS, "loss": LOSSES, "explore": EXPLORATIONS, "networks": NETWORKS}
+# MAN's target: a reading of Eq. (7), or branch's rule on MAN's chain (a control, not a reading)
+CHOICES = {"agent": AGENTS, "target": (*TARGETS, "branch"), "loss": LOSSES, "explore": EXPLORATIONS,
+           "networks": NETWORKS}
 
 
 def check_choice(name, value):
@@ -1369,7 +1371,8 @@ class Config:
     MAN without the enriched state (independent heads on a shared torso)."""
     target: str = setting("paper")
     """Reading of the MAN target: ``paper`` (Algorithm 1), ``code`` (the authors' code) or
-    ``chain`` (Definition 3) (docs/agents.md)."""
+    ``chain`` (Definition 3); or ``branch``, the ``branch`` agent's target on MAN's heads, the mean
+    of the greedy chain's values at s' for every level (a control) (docs/agents.md)."""
     steps: int = setting(30_000, RUN, at_least=1)
     """Environment steps (the maze: 60,000 up to 6-D, 30,000 more a dimension past it; its sparse
     reward and any other env: 30,000)."""

@@ -17,8 +17,10 @@ is named in ``published.md`` beside it): mean and sample std over 9 seeds, evalu
 reached is left out of its row: a mean over fewer seeds than the others would not be comparable.
 The wall times and steps/s are each run's own (``summary.json``), one per seed. For dm_control's
 ladder of joints, ``joints.csv`` and ``joints.png`` give each agent's return at 300k and over
-every evaluation, and MAN − branch of each, against the joints. A MAN run on one shared first
-layer (``--shared-torso``) is a group of its own, "MAN, shared torso": a control, not MAN.
+every evaluation, and MAN − branch of each, against the joints. MAN's controls are groups of their
+own, never averaged into MAN: on one shared first layer (``--shared-torso``), "MAN, shared torso";
+with ``branch``'s target as well (``--target branch``), "MAN, shared torso, branch's target". A
+run of any other group (a reading other than ``paper``) is left out, saying so.
 """
 
 from __future__ import annotations
@@ -40,9 +42,19 @@ PUBLISHED = ROOT / "docs" / "reproduction" / "locomotion" / "published.csv"
 AT = (100_000, 300_000, 500_000)
 PUBLISHED_BINS = 5  # the published curves' discretisation
 THEIRS = {"dqn": "DQN", "bdqn": "BDQN", "hgqn-r1-sum": "HGQN (rank 1)"}  # the published rows shown
-OURS = {"man": "MAN", "branch": "branch", "dqn": "DQN", "ddqn": "DDQN", "man_shared_torso": "MAN, shared torso"}
+OURS = {"man": "MAN", "branch": "branch", "dqn": "DQN", "ddqn": "DDQN", "man_shared_torso": "MAN, shared torso",
+        "man_shared_torso_branch_target": "MAN, shared torso, branch's target"}
 COLOURS = {"man": "tab:red", "branch": "tab:purple", "dqn": "tab:brown", "ddqn": "tab:pink",
-           "man_shared_torso": "tab:orange"}  # the same in every figure
+           "man_shared_torso": "tab:orange", "man_shared_torso_branch_target": "tab:olive"}  # the same in every figure
+
+
+def group(config: dict) -> str:
+    """The group a run is averaged in: its agent, and for MAN each setting of its controls."""
+    if config["agent"] != "man":
+        return config["agent"]
+    target = config.get("target", "paper")
+    return "_".join(["man", *["shared_torso"] * bool(config.get("shared_torso")),
+                     *[f"{target}_target"] * (target != "paper")])
 
 
 def our_runs(folders: list[Path]) -> dict[tuple[str, int, str], list[dict]]:
@@ -55,9 +67,11 @@ def our_runs(folders: list[Path]) -> dict[tuple[str, int, str], list[dict]]:
                 print(f"{run.path.name}: not finished, left out")
                 continue
             config, summary = run.record(), run.read_summary()
+            agent = group(config)
+            if agent not in OURS:
+                print(f"{run.path.name}: {agent} is no group of the table, left out")
+                continue
             returns = {int(row["step"]): row["mean_return"] for row in run.read_evals()}
-            # MAN on branch's one shared first layer is a control of its own, never averaged into MAN
-            agent = "man_shared_torso" if config["agent"] == "man" and config.get("shared_torso") else config["agent"]
             key = config["env_kwargs"]["env"], config["env_kwargs"]["bins"], agent
             # the joints: the entries of the discretised action space, MultiDiscrete([K K ... K])
             joints = len(config["action_space"].split("[")[1].split("]")[0].split()) if "action_space" in config else ""

@@ -29,7 +29,7 @@ MAZE, ATARI, ALGORITHM, RUN = "Maze (--dims, --size, --max-steps)", "Atari (--ga
 BOX = "A gymnasium id (--bins, --max-episode-steps)"
 
 Agents = enum.Enum("Agents", {name: name for name in man.AGENTS}, type=str)
-Targets = enum.Enum("Targets", {name: name for name in man.TARGETS}, type=str)
+Targets = enum.Enum("Targets", {name: name for name in man.CHOICES["target"]}, type=str)
 Losses = enum.Enum("Losses", {name: name for name in man.LOSSES}, type=str)
 Presets = enum.Enum("Presets", {"default": "default", "paper": "paper"}, type=str)
 Explorations = enum.Enum("Explorations", {name: name for name in man.EXPLORATIONS}, type=str)

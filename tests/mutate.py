@@ -59,6 +59,7 @@ ENVS, STACK, ATARI = "tests/test_envs.py", "tests/test_stack.py", "tests/test_at
 TRAINING, LOCOMOTION, REFERENCE = "tests/test_training.py", "tests/test_locomotion.py", "tests/test_reference.py"
 FAILED_RUN = "tests/test_cli.py::test_a_resumed_comparison_whose_run_fails_names_it_and_draws_the_others"
 JOINTS = "tests/test_bench.py::test_the_joints_table_gives_man_less_branch_and_no_spread_of_one_seed"
+CONTROLS = "tests/test_bench.py::test_man_s_controls_are_groups_of_their_own"
 TENSORBOARD = f"{RESUME}::test_tensorboard_logs_the_csv_columns_and_a_resumed_run_hides_its_replayed_steps"
 
 MUTANTS = [
@@ -188,6 +189,10 @@ MUTANTS = [
            "    if target == \"code\":\n        return reference_man_target(q_online, q_target, r, s_next, terminated, "
            "gamma)",
            DEEP),
+    mutant("man-branch-target-as-paper", "MAN with --target branch (the control) trains on the paper reading",
+           "man.py", "self.target = config.target if self.kind == \"man\" else self.kind",
+           "self.target = {\"branch\": \"paper\"}.get(config.target, config.target) if self.kind == \"man\" "
+           "else self.kind", DEEP),
     mutant("tabular-paper-uses-own-prefix", "the tabular paper reading uses the transition's own prefix", "man.py",
            "prefix = self.act(next_state, explore=False)",
            "prefix = action", TABULAR),
@@ -336,8 +341,12 @@ MUTANTS = [
            "        self.eval_file.flush()\n", "",
            f"{RESUME}::test_a_resumed_part_s_files_hold_the_checkpoint_s_rows_before_its_first_new_row"),
     mutant("table-control-into-man", "bench/locomotion_table.py averages MAN's shared-torso control into MAN",
-           "bench/locomotion_table.py", 'config["agent"] == "man" and config.get("shared_torso")', "False",
-           "tests/test_bench.py::test_a_shared_torso_man_run_is_a_group_of_its_own"),
+           "bench/locomotion_table.py", '*["shared_torso"] * bool(config.get("shared_torso"))', "*[]",
+           CONTROLS),
+    mutant("table-target-ignored", "bench/locomotion_table.py averages runs of every MAN target together",
+           "bench/locomotion_table.py", '*[f"{target}_target"] * (target != "paper")', "*[]", CONTROLS),
+    mutant("table-any-group", "bench/locomotion_table.py draws a group it has no label for",
+           "bench/locomotion_table.py", "            if agent not in OURS:", "            if False:", CONTROLS),
     mutant("joints-other-envs", "the joints table takes envs beyond dm_control's ladder", "bench/locomotion_table.py",
            "if e.startswith(\"dm_control/\") and group", "if group", JOINTS),
     mutant("networks-not-checked", "networks too large for the machine are allocated anyway", "man.py",

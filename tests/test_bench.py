@@ -118,22 +118,27 @@ locomotion_table = importlib.util.module_from_spec(table_spec)
 table_spec.loader.exec_module(locomotion_table)
 
 
-def test_a_shared_torso_man_run_is_a_group_of_its_own(tmp_path):
-    """Two MAN runs of dog-stand, one with --shared-torso, in one folder: two groups of one run each,
-    each with its own average over its evaluations (20 and 40; averaged together they would be 30)."""
+def test_man_s_controls_are_groups_of_their_own(tmp_path, capsys):
+    """MAN runs of dog-stand in one folder: plain, with --shared-torso, with --target branch as well,
+    and with the code reading: three groups of one run each, each with its own average over its
+    evaluations (20, 40, 60; any two averaged together would not be), and the code run left out
+    (no group of the table), saying so."""
     import json
 
-    for name, shared, returns in (("man", False, (10, 30)), ("man-torso", True, (30, 50))):
+    for name, shared, target, returns in (("man", False, "paper", (10, 30)), ("man-torso", True, "paper", (30, 50)),
+                                          ("man-torso-branch", True, "branch", (50, 70)),
+                                          ("man-code", False, "code", (70, 90))):
         run = tmp_path / name
         run.mkdir()
         (run / "config.json").write_text(json.dumps({
             "env_kwargs": {"env": "dm_control/dog-stand-v0", "bins": 3}, "agent": "man", "shared_torso": shared,
-            "action_space": "MultiDiscrete([3 3 3])"}))
+            "target": target, "action_space": "MultiDiscrete([3 3 3])"}))
         (run / "summary.json").write_text(json.dumps({"steps": 20_000, "wall_s": 100.0}))
         (run / "eval.csv").write_text("step,mean_return\n10000,%d\n20000,%d\n" % returns)
     groups = locomotion_table.our_runs([tmp_path])
     assert {agent: [(run["all_evals"], run["joints"]) for run in runs] for (_, _, agent), runs in groups.items()} == {
-        "man": [(20, 3)], "man_shared_torso": [(40, 3)]}
+        "man": [(20, 3)], "man_shared_torso": [(40, 3)], "man_shared_torso_branch_target": [(60, 3)]}
+    assert "man-code: man_code_target is no group of the table, left out" in capsys.readouterr().out
 
 
 def test_the_joints_table_gives_man_less_branch_and_no_spread_of_one_seed(tmp_path):

@@ -407,8 +407,8 @@ NVEC = (3, 2, 4)
 
 
 @pytest.mark.parametrize("masked", [False, True])
-@pytest.mark.parametrize("kind,target", [("man", "paper"), ("man", "code"), ("man", "chain"), ("dqn", "paper"),
-                                         ("ddqn", "paper"), ("branch", "paper")])
+@pytest.mark.parametrize("kind,target", [("man", "paper"), ("man", "code"), ("man", "chain"), ("man", "branch"),
+                                         ("dqn", "paper"), ("ddqn", "paper"), ("branch", "paper")])
 def test_targets_by_hand(kind, target, masked):
     """Every agent's target against its definition, computed with separate plain MLPs:
 
@@ -419,7 +419,8 @@ def test_targets_by_hand(kind, target, masked):
       y^n = r + γ (1 − D) V^1(s');
     - dqn: r + γ (1 − D) max over the valid joint actions of the target net;
     - ddqn: the target net at the online net's valid argmax;
-    - branch: the mean over the heads of their Double-DQN values at s'.
+    - branch: the mean over the heads of their Double-DQN values at s';
+    - MAN with branch's target: the same mean along MAN's greedy chain at s', for every level.
     """
     rng = np.random.default_rng(1)
     agent = perturbed_agent(kind, target, NVEC)
@@ -431,8 +432,8 @@ def test_targets_by_hand(kind, target, masked):
     torch.testing.assert_close(agent.targets(s, a_head, r, s_next, d, mask, mask_next), expected)
 
 
-@pytest.mark.parametrize("kind,target", [("man", "paper"), ("man", "code"), ("man", "chain"), ("dqn", "paper"),
-                                         ("ddqn", "paper"), ("branch", "paper")])
+@pytest.mark.parametrize("kind,target", [("man", "paper"), ("man", "code"), ("man", "chain"), ("man", "branch"),
+                                         ("dqn", "paper"), ("ddqn", "paper"), ("branch", "paper")])
 def test_an_update_takes_its_loss_under_the_masks_of_s_and_s_next(kind, target):
     """The loss that update() steps on is Huber's between Q^k(u^k_t, a^k_t) and the targets by hand
     under the batch's masks: the masks reach the loss of training, not only targets()."""
@@ -476,7 +477,7 @@ def hand_targets(agent, kind, target, s, a, r, s_next, d, mask, mask_next):
                 v, _ = hand_double_q(agent, 0, s_next, none, valid)
             flat = torch.as_tensor([joint.index(tuple(row)) for row in a.tolist()])[:, None]
             return (r + gamma * not_done * v)[:, None], flat
-        if kind == "branch" or target == "paper":  # the greedy chain at s' (branch: each head alone)
+        if kind == "branch" or target in ("paper", "branch"):  # the greedy chain at s' (branch: each head alone)
             v, prefix = [], torch.zeros(B, 0, dtype=torch.long)
             for k in range(n):
                 v_k, best = hand_double_q(agent, k, s_next, prefix, valid_next[k])
@@ -484,7 +485,7 @@ def hand_targets(agent, kind, target, s, a, r, s_next, d, mask, mask_next):
                 prefix = torch.cat([prefix, best[:, None]], dim=1)
         else:  # code and chain read the transition's own prefix
             v = [hand_double_q(agent, k, s_next, a[:, :k], valid_next[k])[0] for k in range(n)]
-        if kind == "branch":
+        if "branch" in (kind, target):
             return (r + gamma * not_done * sum(v) / n)[:, None].expand(-1, n), a
         if target == "chain":
             now = [hand_double_q(agent, k, s, a[:, :k], valid_now[k])[0] for k in (1, 2)]
@@ -496,8 +497,9 @@ def test_the_readings_differ_on_the_same_transitions():
     """The hand test above could pass with readings that coincide; here they do not."""
     (batch,) = batches(3, NVEC, 1, batch_size=64)
     s, a, r, s_next, d = (torch.as_tensor(x) for x in batch[:5])
-    y = {t: perturbed_agent("man", t, NVEC).targets(s, a, r, s_next, d) for t in man.TARGETS}
+    y = {t: perturbed_agent("man", t, NVEC).targets(s, a, r, s_next, d) for t in man.CHOICES["target"]}
     assert not torch.allclose(y["paper"], y["code"]) and not torch.allclose(y["code"], y["chain"])
+    assert not torch.allclose(y["paper"], y["branch"])
 
 
 def test_soft_target_update_follows_its_formula_after_k_updates():
