@@ -324,6 +324,11 @@ def once_each(values: list, option: str) -> list:
     return unique
 
 
+def option_name(text: str) -> str:
+    """``"--shared-torso=yes"`` or ``"shared-torso"`` -> ``"shared_torso"``: the 'man train' option named."""
+    return text.partition("=")[0].strip().removeprefix("--").replace("-", "_")
+
+
 def sweep_options(sweeps: list[str]) -> dict[str, list[tuple[str, list[str]]]]:
     """``["gamma=0.5,0.99", "shared_torso=no,yes"]`` -> ``{"gamma": [("0.5", ["--gamma", "0.5"]), ...],
     "shared_torso": [("false", []), ("true", ["--shared-torso"])]}``: the 'man train' options of
@@ -333,8 +338,7 @@ def sweep_options(sweeps: list[str]) -> dict[str, list[tuple[str, list[str]]]]:
     options = {param.name: param for param in command.params if param.param_type_name == "option"}
     swept = {}
     for text in sweeps:
-        name, _, values = text.partition("=")
-        name = name.strip().removeprefix("--").replace("-", "_")
+        name, values = option_name(text), text.partition("=")[2]
         if not values or name not in options:
             fail(f"--sweep {text!r}: give OPTION=V1,V2,... with OPTION a 'man train' option (e.g. gamma=0.5,0.99)")
         if name in COMPARE_OWNS or name in swept:
@@ -413,7 +417,7 @@ def compare(
     runs in --out are reused, so the same command resumes an interrupted comparison.
     """
     extra = list(ctx.args)
-    given = {arg[2:].split("=")[0].replace("-", "_"): arg for arg in extra if arg.startswith("--")}  # name: as typed
+    given = {option_name(arg): arg for arg in extra if arg.startswith("--")}  # name: as typed
     owned = [arg for name, arg in given.items() if name in COMPARE_OWNS]
     if owned:
         fail(f"{owned[0]} is not a 'man train' option here: compare sets it for each run")

@@ -495,6 +495,9 @@ MUTANTS = [
     mutant("sweep-beside-its-option", "an option given beside its --sweep sets every run alike, each named for a "
            "value it lacks", "cli.py", "    if twice:\n", "    if False:\n",
            "tests/test_cli.py::test_compare_refuses_bad_options", within=True),
+    mutant("option-name-with-value", "an option given as --name=value is not known by its name", "cli.py",
+           'return text.partition("=")[0].strip()', "return text.strip()",
+           "tests/test_cli.py::test_compare_refuses_bad_options", within=True),
     mutant("sweep-flag-never-given", "a swept flag's true runs without the flag", "cli.py",
            '([option] if value == "true" else []) if flag', "[] if flag",
            "tests/test_cli.py::test_compare_sweeps_a_flag_given_and_not", within=True),
